@@ -1,0 +1,29 @@
+# The two commands of the README: `make demo` (the main job) and `make test`. Both set up .venv first.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test lint bench table clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[test,pettingzoo]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/dvf demo --out runs/demo
+
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q
+
+table: $(STAMP)
+	$(BIN)/dvf table --out runs/table
+
+bench: $(STAMP)
+	$(BIN)/python bench/engine.py
+
+clean:
+	rm -rf runs .pytest_cache

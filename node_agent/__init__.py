@@ -1,0 +1,1 @@
+"""Distributor nodes: the tabular learning kernels and the node process."""

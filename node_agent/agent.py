@@ -1,0 +1,55 @@
+"""Tabular learners of a batch of (run, node) pairs: Q tables plus counter-based draws, no I/O."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dvf import rng
+from node_agent import qlearning as ql
+from node_agent.config import LearningConfig
+
+DRAW_BLOCK = 256  # ticks of random draws computed at once
+
+
+class TabularAgents:
+    """Q tables of B runs x N nodes; the engine holds all nodes, a node process holds itself (1 x 1)."""
+
+    def __init__(self, n_states, n_actions, node_ids, seed: int, trials, learning: LearningConfig,
+                 learn_steps: int) -> None:
+        self.layout = ql.table_layout(n_states, n_actions)
+        self.trials = np.asarray(trials, dtype=np.int64)
+        self.node_ids = np.asarray(node_ids, dtype=np.int64)
+        self.q = ql.new_tables(self.layout, self.trials.size)
+        self.learning = learning
+        self.learn_steps = learn_steps
+        streams = np.array([rng.Stream.EXPLORE, rng.Stream.ACTION, rng.Stream.TIE])
+        # (3, B, N) keys of the three acting streams.
+        self._keys = rng.key(seed, self.trials[None, :, None], streams[:, None, None], self.node_ids[None, None, :])
+        self._u_t0, self._u = -1, np.empty((0,))
+
+    def _draws(self, tick: int) -> np.ndarray:
+        """(3, B, N) uniforms of tick; drawn for a block of ticks at once since they are pure."""
+        k = tick - self._u_t0
+        if self._u_t0 < 0 or not 0 <= k < len(self._u):
+            self._u_t0, k = tick, 0
+            ticks = np.arange(tick, tick + DRAW_BLOCK)[:, None, None, None]
+            self._u = rng.uniform_from_key(self._keys[None], ticks)
+        return self._u[k]
+
+    def act(self, tick: int, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Actions (B, N) chosen at `tick` in states s (B, N), and V(s) from the same table."""
+        u = self._draws(tick)
+        eps = self.learning.epsilon(tick, self.learn_steps)
+        return ql.act(self.q, self.layout, s, eps, u[0], u[1], u[2])
+
+    def values(self, s: np.ndarray) -> np.ndarray:
+        """(B, N) V(s) = max_a Q[s, a]."""
+        return ql.state_values(self.q, self.layout, s)
+
+    def learn(self, tick: int, s: np.ndarray, a: np.ndarray, reward_term: np.ndarray,
+              value_term: np.ndarray) -> None:
+        """Update Q[s, a] of the transition of `tick` (a no-op in the evaluation phase)."""
+        if tick >= self.learn_steps:
+            return
+        target = ql.td_target(reward_term, value_term, self.learning.gamma)
+        ql.update(self.q, self.layout, s, a, target, self.learning.alpha(tick, self.learn_steps))

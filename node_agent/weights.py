@@ -1,0 +1,53 @@
+"""The four algorithms as pairs of weight matrices (WR on rewards, WV on values), SPEC section 5."""
+
+from __future__ import annotations
+
+import numpy as np
+
+ALGORITHMS = ("global", "local", "dreward", "dvf")
+ALGORITHM_NAMES = {
+    "global": "Global reward",
+    "local": "Local",
+    "dreward": "Dist. reward",
+    "dvf": "Dist. value fn",
+}
+
+
+def check_algorithm(name: str) -> str:
+    """The algorithm name, or ValueError naming the choices."""
+    if name not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {name!r}; choose from {', '.join(ALGORITHMS)}")
+    return name
+
+
+def average_row(i: int, live_neighbours, n_nodes: int) -> np.ndarray:
+    """(N,) row i of F: 1 / (1 + deg_i) on i and its live distributor neighbours, else 0."""
+    nb = sorted(set(int(j) for j in live_neighbours) - {i})
+    row = np.zeros(n_nodes)
+    row[[i, *nb]] = 1.0 / (1 + len(nb))
+    return row
+
+
+def weight_rows(algorithm: str, i: int, live_neighbours, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row i of (WR, WV) for an algorithm; all a node ever needs of the two matrices."""
+    check_algorithm(algorithm)
+    eye = np.zeros(n_nodes)
+    eye[i] = 1.0
+    if algorithm == "global":
+        return np.ones(n_nodes), eye
+    if algorithm == "local":
+        return eye, eye.copy()
+    f = average_row(i, live_neighbours, n_nodes)
+    return (f, eye) if algorithm == "dreward" else (eye, f)
+
+
+def weight_matrices(algorithm: str, adjacency: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(WR, WV), each (N, N), for an algorithm on a distributor adjacency matrix (N, N) bool."""
+    n = adjacency.shape[0]
+    rows = [weight_rows(algorithm, i, np.flatnonzero(adjacency[i]), n) for i in range(n)]
+    return np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
+
+
+def needs_neighbours(algorithm: str) -> tuple[bool, bool]:
+    """Whether a node must wait for its neighbours' rewards, and for their values, each tick."""
+    return algorithm == "dreward", algorithm == "dvf"

@@ -1,0 +1,1 @@
+"""Runs: the in-process engine, experiments and reports, and the orchestrator process."""

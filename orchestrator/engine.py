@@ -1,0 +1,86 @@
+"""The fast in-process engine: every (algorithm, trial) run of one grid stepped together."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from node_agent import qlearning as ql
+from node_agent.agent import TabularAgents
+from node_agent.weights import weight_matrices
+from orchestrator.config import ExperimentConfig
+from plant import spaces
+from plant.grid import Grid
+from plant.sim import PlantSim
+
+
+@dataclass(frozen=True, eq=False)
+class RunSpec:
+    """One run: an algorithm and a trial index on a grid."""
+
+    algorithm: str
+    trial: int
+
+
+class LocalEngine:
+    """Plant and all nodes of B runs in one process, in the SPEC's act-then-learn tick order.
+
+    Tick t: the nodes hold x_t and a_t; the plant applies a_t, solves, gives rewards r_t and x';
+    each node takes V(x') and its next action a_{t+1} from its not yet updated table (from the
+    reset state instead of x' when an episode ends), then updates Q[x_t, a_t] with
+    sum_j WR_ij r_j + gamma * sum_j WV_ij V_j(x'_j).
+    """
+
+    def __init__(self, grid: Grid, cfg: ExperimentConfig, runs: list[RunSpec]) -> None:
+        self.grid, self.cfg, self.runs = grid, cfg, runs
+        p = cfg.protocol
+        trials = np.array([r.trial for r in runs])
+        self.plant = PlantSim(grid, p.seed, trials)
+        self.agents = TabularAgents(grid.n_states, grid.n_actions, np.arange(grid.n_dist), p.seed, trials,
+                                    cfg.learning, p.learn_steps)
+        wr, wv = {}, {}
+        for alg in {r.algorithm for r in runs}:
+            wr[alg], wv[alg] = weight_matrices(alg, grid.adjacency)
+        self.wr = np.stack([wr[r.algorithm] for r in runs])  # (B, N, N)
+        self.wv = np.stack([wv[r.algorithm] for r in runs])
+        self.tick = 0
+        self.cost = np.zeros((len(runs), p.total_steps))
+        self.plant.reset(0)
+        self.s, _ = self.plant.node_states, None
+        self.a, _ = self.agents.act(0, self.s)
+
+    def step(self) -> np.ndarray:
+        """Run one tick for every run; returns the step costs (B,)."""
+        t, p, vw = self.tick, self.cfg.protocol, self.plant.views
+        self.plant.apply(spaces.requests(vw, self.a))
+        r_t = self.plant.rewards
+        s_tp1 = self.plant.node_states
+        cost = spaces.step_cost(r_t)
+        self.cost[:, t] = cost
+        if t + 1 < p.total_steps:
+            if (t + 1) % p.episode_steps == 0:
+                v_tp1 = self.agents.values(s_tp1)
+                self.plant.reset(t + 1)
+                s_act = self.plant.node_states
+                a_tp1, _ = self.agents.act(t + 1, s_act)
+            else:
+                s_act = s_tp1
+                a_tp1, v_tp1 = self.agents.act(t + 1, s_act)
+        else:
+            v_tp1, s_act, a_tp1 = self.agents.values(s_tp1), s_tp1, self.a
+        if t < p.learn_steps:
+            self.agents.learn(t, self.s, self.a, ql.weighted_sum(self.wr, r_t), ql.weighted_sum(self.wv, v_tp1))
+        self.s, self.a = s_act, a_tp1
+        self.tick = t + 1
+        return cost
+
+    def run(self, progress: Callable[[int], None] | None = None, every: int = 1000) -> np.ndarray:
+        """Run every remaining tick; returns the cost series (B, T)."""
+        total = self.cfg.protocol.total_steps
+        while self.tick < total:
+            self.step()
+            if progress is not None and (self.tick % every == 0 or self.tick == total):
+                progress(self.tick)
+        return self.cost

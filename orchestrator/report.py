@@ -1,0 +1,126 @@
+"""Reports of experiments: the Table 1 markdown, Fig. 3-like cost curves and Fig. 2-like grid drawings."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from node_agent.weights import ALGORITHM_NAMES, ALGORITHMS
+from plant.grid import Grid
+
+# The paper's Table 1 as far as our copy has it (SPEC section 10): (mean, ci95, rank); None = lost.
+PAPER_TABLE: dict[str, dict[str, tuple[float | None, float | None, int]]] = {
+    "A": {"global": (4.55, 1.22, 1), "local": (41.67, 0.39, 4), "dreward": (41.00, 0.30, 3), "dvf": (17.17, 5.87, 2)},
+    "B": {"global": (0.79, 0.28, 3), "local": (193.33, 3.22, 4), "dreward": (0.65, 0.57, 2), "dvf": (0.32, 0.07, 1)},
+    "C": {"global": (72.33, 6.82, 2), "local": (115.50, 3.97, 4), "dreward": (90.00, 1.78, 3), "dvf": (None, None, 1)},
+    "D": {"global": (0.72, 0.17, 3), "local": (113.00, 1.07, 4), "dreward": (0.32, 0.19, 2), "dvf": (None, None, 1)},
+}
+
+
+def ranks(means: dict[str, float]) -> dict[str, int]:
+    """Rank 1 = lowest cost."""
+    order = sorted(means, key=lambda a: means[a])
+    return {a: i + 1 for i, a in enumerate(order)}
+
+
+def table_markdown(table: dict[str, dict[str, dict]], oracle: dict[str, dict] | None = None) -> str:
+    """Our Table 1 beside the paper's, with ranks, as markdown."""
+    out = ["| grid | algorithm | ours: avg cost ± 95% CI | our rank | paper: avg cost ± 95% CI | paper rank |",
+           "|---|---|---|---|---|---|"]
+    for g, algs in table.items():
+        means = {a: c["mean"] for a, c in algs.items() if c["mean"] is not None}
+        rk = ranks(means)
+        for a in ALGORITHMS:
+            if a not in algs:
+                continue
+            c = algs[a]
+            ci = f" ± {c['ci95']:.2f}" if c["ci95"] is not None else ""
+            ours = f"{c['mean']:.2f}{ci}" if c["mean"] is not None else "-"
+            pm, pci, prank = PAPER_TABLE.get(g, {}).get(a, (None, None, None))
+            paper = "n/a" if pm is None else f"{pm:.2f} ± {pci:.2f}"
+            out.append(f"| {g} | {ALGORITHM_NAMES[a]} | {ours} | {rk.get(a, '-')} | {paper} | {prank or '-'} |")
+    if oracle:
+        out += ["", "| grid | oracle best static setting | method | all resistors at minimum | random settings |",
+                "|---|---|---|---|---|"]
+        for g, o in oracle.items():
+            out.append(f"| {g} | {o['best_cost']:.3f} | {o['method']} | {o['all_min_cost']:.3f} | "
+                       f"{o['random_cost_mean']:.2f} ± {o['random_cost_std']:.2f} (sd) |")
+    return "\n".join(out) + "\n"
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_costs(path: Path, grid: str, curves: np.ndarray, labels: list[str], stride: int, learn_steps: int,
+               oracle_cost: float | None = None) -> Path:
+    """Fig. 3-like: cumulative evaluation cost per algorithm (mean over trials), log scale."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    start = learn_steps // stride
+    ticks = (np.arange(curves.shape[1] - start) + 1) * stride
+    algs = [lab.split(":")[0] for lab in labels]
+    for a in ALGORITHMS:
+        rows = [k for k, x in enumerate(algs) if x == a]
+        if not rows:
+            continue
+        base = curves[rows, start - 1][:, None] if start > 0 else 0.0
+        ev = curves[rows, start:] - base
+        ax.plot(ticks, np.maximum(ev.mean(axis=0), 1e-3), label=ALGORITHM_NAMES[a])
+    if oracle_cost is not None and oracle_cost > 0:
+        ax.plot(ticks, oracle_cost * ticks, "k:", label="oracle bound")
+    ax.set_yscale("log")
+    ax.set_xlabel("evaluation step")
+    ax.set_ylabel("cumulative cost")
+    ax.set_title(f"Grid {grid}: cumulative cost in evaluation (mean over trials)")
+    ax.legend()
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def draw_grid(path: Path, grid: Grid) -> Path:
+    """Fig. 2-like drawing of a grid from its file: providers, distributors, cities, line ids."""
+    plt = _plt()
+    pos = dict(grid.positions)
+    names = grid.bus_names
+    missing = [n for n in names if n not in pos]
+    if missing:  # fall back to a circle for nodes without xy
+        for k, n in enumerate(missing):
+            ang = 2 * np.pi * k / len(missing)
+            pos[n] = (np.cos(ang) * 3, np.sin(ang) * 3)
+    fig, ax = plt.subplots(figsize=(6.4, 4.8))
+    for li, (a, b) in enumerate(zip(grid.line_a, grid.line_b, strict=True)):
+        (x0, y0), (x1, y1) = pos[names[a]], pos[names[b]]
+        ax.plot([x0, x1], [y0, y1], "-", color="0.4", zorder=1)
+        ax.text((x0 + x1) / 2, (y0 + y1) / 2, str(grid.line_ids[li]), fontsize=7, color="0.3",
+                ha="center", va="center", bbox={"fc": "white", "ec": "none", "pad": 0.5})
+    style = {"D": ("o", "#8fb3d9", 420), "C": ("s", "#f2c38b", 320), "P": ("^", "#9ed49e", 420)}
+    for n in names:
+        i = names.index(n)
+        kind = "D" if i < grid.n_dist else ("C" if i < grid.n_unknown else "P")
+        m, col, size = style[kind]
+        x, y = pos[n]
+        ax.scatter([x], [y], marker=m, s=size, c=col, edgecolors="k", zorder=2)
+        label = n
+        if kind == "C":
+            label += f"\n{grid.city_v_des_volt[i - grid.n_dist]:g} V"
+        elif kind == "P":
+            label += f"\n{grid.provider_volt[i - grid.n_unknown]:g} V"
+        ax.text(x, y, label, fontsize=7, ha="center", va="center", zorder=3)
+    ax.set_title(f"Grid {grid.name}: {grid.n_dist} distributors (circles), {grid.n_city} cities (squares), "
+                 f"{grid.n_prov} providers (triangles)", fontsize=8)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,1 @@
+"""The plant: grid files, DC physics, local spaces, and the plant process."""

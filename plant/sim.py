@@ -1,0 +1,57 @@
+"""The plant's state over a batch of runs: resistor levels and voltages, stepped by the kernels."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dvf import rng
+from plant import physics, spaces
+from plant.grid import Grid
+
+
+class PlantSim:
+    """Resistor levels and last solve of B runs of one grid (a distributed plant is B = 1)."""
+
+    def __init__(self, grid: Grid, seed: int, trials: np.ndarray) -> None:
+        self.grid = grid
+        self.circuit = physics.circuit(grid)
+        self.views = spaces.views(grid)
+        self.lines_views = physics.line_views(self.views.line, grid.n_lines)
+        self.trials = np.asarray(trials, dtype=np.int64)
+        self._reset_key = rng.key(seed, self.trials[:, None], rng.Stream.RESET, 0)  # (B, 1)
+        self.level = np.zeros((self.trials.size, grid.n_lines), dtype=np.int64)
+        self.v_bus = np.zeros((self.trials.size, self.circuit.n_bus))
+        self.line_state = np.zeros((self.trials.size, self.views.owner.size), dtype=np.int64)
+
+    def reset_levels(self, tick: int) -> np.ndarray:
+        """(B, L) the uniformly drawn resistor levels of an episode starting at `tick`."""
+        u = rng.uniform_from_key(self._reset_key, tick, np.arange(self.grid.n_lines))
+        return np.minimum((u * self.circuit.n_levels).astype(np.int64), self.circuit.n_levels - 1)
+
+    def reset(self, tick: int) -> None:
+        """Start an episode at `tick`: draw every resistor, solve; item 2 reads "same"."""
+        self.set_levels(self.reset_levels(tick))
+
+    def set_levels(self, level: np.ndarray) -> None:
+        """Put the resistors at given levels (B, L) as at an episode start and solve."""
+        self.level = np.asarray(level, dtype=np.int64).reshape(self.level.shape).copy()
+        self.v_bus = physics.solve(self.circuit, self.level)
+        self.line_state = spaces.line_states(self.views, self.v_bus, None, self.level)
+
+    def apply(self, req: np.ndarray) -> None:
+        """Arbitrate per-view requests (B, V), move the resistors, solve."""
+        change = physics.arbitrate(req, self.lines_views)
+        self.level = physics.move(self.level, change, self.circuit.n_levels)
+        v_new = physics.solve(self.circuit, self.level)
+        self.line_state = spaces.line_states(self.views, v_new, self.v_bus, self.level)
+        self.v_bus = v_new
+
+    @property
+    def node_states(self) -> np.ndarray:
+        """(B, N) each distributor's local state index."""
+        return spaces.node_states(self.views, self.line_state)
+
+    @property
+    def rewards(self) -> np.ndarray:
+        """(B, N) each distributor's local reward at the current voltages."""
+        return spaces.local_rewards(self.grid, self.v_bus)

@@ -1,0 +1,162 @@
+"""Pure kernels of a distributor's local spaces: observation items, state index, actions, reward.
+
+Conventions (SPEC sections 2-4), all mixed-radix with the first line (lowest line id) most
+significant, like ``np.ravel_multi_index``:
+
+* line state = ``item1 * (n2 * 3) + item2 * 3 + item3`` with
+  item1: other end's voltage > own voltage (0 no, 1 yes);
+  item2 (distributor line): neighbour voltage since the previous tick, 0 rose, 1 fell, 2 same (n2 = 3);
+  item2 (city line): city needs more voltage, 0 no, 1 yes (n2 = 2);
+  item2 (provider line): none (n2 = 1);
+  item3: resistor at 0 min, 1 max, 2 between.
+* line request digit = request + 1: 0 halve, 1 same, 2 double.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from plant.grid import Grid, LineKind
+
+ROSE, FELL, SAME = 0, 1, 2
+AT_MIN, AT_MAX, BETWEEN = 0, 1, 2
+
+
+@dataclass(frozen=True, eq=False)
+class Views:
+    """Per-view index arrays (a view is one line seen by one distributor), built once per grid."""
+
+    n_nodes: int
+    owner: np.ndarray  # (V,) distributor index
+    line: np.ndarray  # (V,) line index
+    kind: np.ndarray  # (V,) LineKind value = line state count
+    own_bus: np.ndarray  # (V,)
+    other_bus: np.ndarray  # (V,)
+    n_item2: np.ndarray  # (V,) 3, 2 or 1
+    city_v_des_volt: np.ndarray  # (V,) V, desired voltage of the city on a city view, else 0
+    state_mult: np.ndarray  # (V,) place value of the view's line state in the owner's state
+    action_mult: np.ndarray  # (V,) place value of the view's request digit in the owner's action
+    n_levels: int
+    same_tol_volt: float
+    starts: np.ndarray  # (N,) first view of each owner (views sorted by owner, every owner has one)
+    is_dd: np.ndarray  # (V,) 1 on distributor-distributor views
+    is_city: np.ndarray  # (V,) 1 on distributor-city views
+
+    def select(self, nodes: np.ndarray) -> Views:
+        """The views of some distributors only (ascending), owners renumbered 0..len(nodes)-1."""
+        nodes = np.asarray(nodes)
+        keep = np.isin(self.owner, nodes)
+        owner = np.searchsorted(nodes, self.owner[keep])
+        return Views(
+            n_nodes=len(nodes),
+            owner=owner,
+            **{f: getattr(self, f)[keep] for f in ("line", "kind", "own_bus", "other_bus", "n_item2",
+                                                  "city_v_des_volt", "state_mult", "action_mult",
+                                                  "is_dd", "is_city")},
+            n_levels=self.n_levels,
+            same_tol_volt=self.same_tol_volt,
+            starts=_starts(owner, len(nodes)),
+        )
+
+
+def views(grid: Grid) -> Views:
+    """Per-view index arrays of a grid."""
+    vt = grid.views
+    owner, line, kind, other = (vt[:, k].copy() for k in range(4))
+    n_item2 = np.where(kind == LineKind.DISTRIBUTOR, 3, np.where(kind == LineKind.CITY, 2, 1))
+    v_des = np.zeros(len(vt))
+    is_city = kind == LineKind.CITY
+    v_des[is_city] = grid.city_v_des_volt[other[is_city] - grid.n_dist]
+    state_mult = np.ones(len(vt), dtype=np.int64)
+    action_mult = np.ones(len(vt), dtype=np.int64)
+    for i in range(grid.n_dist):
+        idx = np.flatnonzero(owner == i)  # ascending line id
+        sm = am = 1
+        for v in idx[::-1]:
+            state_mult[v], action_mult[v] = sm, am
+            sm *= int(kind[v])
+            am *= 3
+    return Views(
+        n_nodes=grid.n_dist, owner=owner, line=line, kind=kind, own_bus=owner.copy(), other_bus=other,
+        n_item2=n_item2, city_v_des_volt=v_des, state_mult=state_mult, action_mult=action_mult,
+        n_levels=grid.physics.n_levels, same_tol_volt=grid.physics.same_tol_volt,
+        starts=_starts(owner, grid.n_dist),
+        is_dd=(n_item2 == 3).astype(np.int64), is_city=(n_item2 == 2).astype(np.int64),
+    )
+
+
+def _starts(owner: np.ndarray, n_nodes: int) -> np.ndarray:
+    return np.searchsorted(owner, np.arange(n_nodes))
+
+
+def line_states(vw: Views, v_bus: np.ndarray, v_bus_prev: np.ndarray | None, level: np.ndarray) -> np.ndarray:
+    """(B, V) local state of every view from voltages (B, n_bus), previous voltages, levels (B, L).
+
+    ``v_bus_prev=None`` marks the first tick of an episode, where item 2 of a distributor line is "same".
+    """
+    v_own = v_bus[:, vw.own_bus]
+    v_other = v_bus[:, vw.other_bus]
+    item1 = v_other > v_own
+    if v_bus_prev is None:
+        trend = SAME
+    else:
+        dv = v_other - v_bus_prev[:, vw.other_bus]
+        # rose 0, fell 1, same 2
+        trend = SAME - 2 * (dv > vw.same_tol_volt) - (dv < -vw.same_tol_volt)
+    needs = v_other < vw.city_v_des_volt
+    item2 = vw.is_dd * trend + vw.is_city * needs
+    k = level[:, vw.line]
+    item3 = BETWEEN - 2 * (k == 0) - (k == vw.n_levels - 1)
+    return item1 * (vw.n_item2 * 3) + item2 * 3 + item3
+
+
+def node_states(vw: Views, line_state: np.ndarray) -> np.ndarray:
+    """(B, N) state index of every distributor from view states (B, V)."""
+    return np.add.reduceat(line_state * vw.state_mult, vw.starts, axis=1)
+
+
+def decode_states(vw: Views, s: np.ndarray) -> np.ndarray:
+    """(B, V) view states from node states (B, N): the inverse of ``node_states``."""
+    return (s[:, vw.owner] // vw.state_mult) % vw.kind
+
+
+def split_line_state(vw: Views, line_state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Items 1, 2 and 3 of view states (B, V)."""
+    return line_state // (vw.n_item2 * 3), (line_state // 3) % vw.n_item2, line_state % 3
+
+
+def requests(vw: Views, a: np.ndarray) -> np.ndarray:
+    """(B, V) per-line requests in {-1, 0, +1} from joint actions (B, N)."""
+    return (a[:, vw.owner] // vw.action_mult) % 3 - 1
+
+
+def joint_action(vw: Views, req: np.ndarray) -> np.ndarray:
+    """(B, N) joint actions from per-view requests (B, V): the inverse of ``requests``."""
+    return np.add.reduceat((req + 1) * vw.action_mult, vw.starts, axis=1)
+
+
+def shortfall_volt(grid: Grid, v_bus: np.ndarray) -> np.ndarray:
+    """(B, C) how far each city is below its desired voltage, V (0 when satisfied)."""
+    v_city = v_bus[:, grid.n_dist : grid.n_unknown]
+    return np.maximum(0.0, grid.city_v_des_volt - v_city)
+
+
+def local_rewards(grid: Grid, v_bus: np.ndarray) -> np.ndarray:
+    """(B, N) reward R_i = -sum of the shortfalls of the cities on distributor i (SPEC section 4)."""
+    short = shortfall_volt(grid, v_bus)
+    out = np.zeros((v_bus.shape[0], grid.n_dist))
+    owner = grid.city_owner
+    # Fixed-order accumulation: bit-identical for any batch size.
+    for c in range(grid.n_city):
+        out[:, owner[c]] -= short[:, c]
+    return out
+
+
+def step_cost(r: np.ndarray) -> np.ndarray:
+    """(B,) step cost -sum_i R_i, summed in ascending node order."""
+    cost = np.zeros(r.shape[0])
+    for i in range(r.shape[1]):
+        cost -= r[:, i]
+    return cost
