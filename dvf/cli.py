@@ -191,6 +191,119 @@ def cmd_grid(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- distributed run ---------------------------------------------------------------------------
+
+
+def _add_run(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--grid", required=True, help="grid name (A, B, C, D) or path to a grid TOML")
+    p.add_argument("--algorithm", default="dvf", help="global, local, dreward or dvf (default dvf)")
+    p.add_argument("--trial", type=int, default=0, help="trial index: selects the random streams (default 0)")
+    _add_protocol(p, trials=False)
+    p.add_argument("--run-id", dest="run_id", help="key prefix dvf/<run-id>/ (default GRID-ALGORITHM-sSEED-tTRIAL)")
+    p.add_argument("--tick-timeout", dest="tick_timeout", type=float, default=5.0,
+                   help="seconds a tick waits for a missing message before treating its sender as holding (default 5)")
+    p.add_argument("--start-timeout", dest="start_timeout", type=float, default=60.0,
+                   help="seconds the orchestrator waits for every process to be ready (default 60)")
+
+
+def _add_transport(p: argparse.ArgumentParser, mode: str = "peer") -> None:
+    p.add_argument("--mode", default=mode, choices=("peer", "client", "router"), help=f"zenoh mode (default {mode})")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)")
+    p.add_argument("--lease-ms", dest="lease_ms", type=int, default=1000,
+                   help="zenoh lease in ms: how soon others notice this process gone (default 1000)")
+    p.add_argument("--connect-timeout", dest="connect_timeout", type=float, default=10.0,
+                   help="seconds to wait for a --connect endpoint to answer (default 10)")
+    p.add_argument("--zenoh-config", dest="zenoh_config", help="zenoh JSON5 file applied first (TLS, ACL, users)")
+
+
+def _run_config(args: argparse.Namespace):
+    from node_agent.weights import check_algorithm
+    from orchestrator.config import RunConfig, default_run_id
+    from plant.grid import load_grid
+
+    _default_config(args)
+    try:
+        check_algorithm(args.algorithm)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    load_grid(args.grid)
+    cfg = _experiment_cfg(args)
+    if args.trial < 0:
+        raise UserError("--trial must be >= 0")
+    run_id = args.run_id or default_run_id(args.grid, args.algorithm, cfg.protocol.seed, args.trial)
+    from dvf.wire import Keys, WireError
+
+    try:
+        Keys(run_id)
+    except WireError as e:
+        raise UserError(f"--run-id: {e}") from None
+    return RunConfig(args.grid, args.algorithm, args.trial, cfg, run_id, args.tick_timeout, args.start_timeout)
+
+
+def _transport(args: argparse.Namespace):
+    from dvf.transport import TransportConfig
+
+    return TransportConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect),
+                           lease_ms=args.lease_ms, connect_timeout_s=args.connect_timeout,
+                           config_file=args.zenoh_config)
+
+
+def _common_argv(args: argparse.Namespace) -> list[str]:
+    """The run flags, as a command line that every process of `dvf up` is started with."""
+    out = ["--grid", str(args.grid), "--algorithm", args.algorithm, "--trial", str(args.trial)]
+    for flag, val in (("--config", args.config), ("--seed", args.seed), ("--learn-steps", args.learn_steps),
+                      ("--eval-steps", args.eval_steps), ("--episode-steps", args.episode_steps),
+                      ("--run-id", args.run_id), ("--tick-timeout", args.tick_timeout),
+                      ("--start-timeout", args.start_timeout)):
+        if val is not None:
+            out += [flag, str(val)]
+    for s in args.set or []:
+        out += ["--set", s]
+    return out
+
+
+def cmd_plant(args: argparse.Namespace) -> int:
+    """The plant process of a distributed run."""
+    from plant.service import main as plant_main
+
+    return plant_main(_transport(args), _run_config(args))
+
+
+def cmd_node(args: argparse.Namespace) -> int:
+    """One distributor process of a distributed run."""
+    from node_agent.service import main as node_main
+    from plant.grid import load_grid
+
+    rc = _run_config(args)
+    load_grid(rc.grid).node_index(args.id)
+    return node_main(_transport(args), rc, args.id)
+
+
+def cmd_orchestrator(args: argparse.Namespace) -> int:
+    """The orchestrator process of a distributed run."""
+    from orchestrator.service import main as orch_main
+
+    return orch_main(_transport(args), _run_config(args), Path(args.out), progress=not args.quiet)
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    """Every process of one distributed run on this machine, as Zenoh peers on loopback."""
+    from orchestrator.launcher import up
+
+    rc = _run_config(args)
+    args.run_id = rc.run_id
+    code = up(rc.grid, _common_argv(args), Path(args.out))
+    if code == 0:
+        summary = json.loads((Path(args.out) / "summary.json").read_text())
+        run = summary["runs"][0]
+        print(f"{run['grid']}/{run['algorithm']} trial {run['trial']}: eval avg cost {run['eval_avg_cost']}, "
+              f"{summary.get('ticks_per_second')} ticks/s, cost_series_sha256 {run['cost_series_sha256'][:16]}...")
+    return code
+
+
 # ---- parser ------------------------------------------------------------------------------------
 
 
@@ -231,10 +344,43 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_solve)
 
+    p = sub.add_parser("up", help="a whole distributed run on this machine (one process per distributor)")
+    _add_run(p)
+    p.add_argument("--out", default="runs/up", help="output directory (default runs/up)")
+    p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("orchestrator", help="the orchestrator process of a distributed run")
+    _add_run(p)
+    _add_transport(p)
+    p.add_argument("--out", default="runs/up", help="output directory (default runs/up)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_orchestrator)
+
+    p = sub.add_parser("plant", help="the plant process of a distributed run")
+    _add_run(p)
+    _add_transport(p)
+    p.set_defaults(func=cmd_plant)
+
+    p = sub.add_parser("node", help="one distributor process of a distributed run")
+    p.add_argument("--id", required=True, help="distributor id, e.g. D2")
+    _add_run(p)
+    _add_transport(p)
+    p.set_defaults(func=cmd_node)
+
     p = sub.add_parser("grid", help="validate and describe a grid")
     p.add_argument("--grid", required=True, help="grid name or path")
     p.set_defaults(func=cmd_grid)
     return ap
+
+
+def _runtime_errors() -> tuple[type[Exception], ...]:
+    """Error types of the distributed runtime, imported only if a command loaded them."""
+    out: list[type[Exception]] = []
+    if "dvf.transport" in sys.modules:
+        out.append(sys.modules["dvf.transport"].TransportError)
+    if "orchestrator.service" in sys.modules:
+        out.append(sys.modules["orchestrator.service"].OrchestratorError)
+    return tuple(out)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -243,7 +389,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (UserError, GridError, ConfigError) as e:
+    except (UserError, GridError, ConfigError, *_runtime_errors()) as e:
         print(f"dvf {args.command}: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

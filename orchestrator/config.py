@@ -57,3 +57,41 @@ class ExperimentConfig:
 def load_experiment(path: str | Path | None = PAPER, overrides: list[str] | None = None) -> ExperimentConfig:
     """Experiment config from a TOML file (default: the paper's protocol) with overrides."""
     return cfgio.load(ExperimentConfig, path, overrides)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One distributed run: every process of it is started with the same values."""
+
+    grid: str  # grid name or path
+    algorithm: str  # global | local | dreward | dvf
+    trial: int  # trial index (selects the random streams)
+    experiment: ExperimentConfig
+    run_id: str  # key prefix dvf/<run_id>/...
+    tick_timeout_s: float = 5.0  # s a tick waits for a missing message before treating its sender as holding
+    start_timeout_s: float = 60.0  # s the orchestrator waits for every process to be ready
+
+    def digest(self) -> str:
+        """Hash of everything that must agree between the processes of a run (grid file included)."""
+        import hashlib
+        import json
+        from dataclasses import asdict
+
+        from plant.grid import resolve_grid_path
+
+        doc = {
+            "grid": hashlib.sha256(resolve_grid_path(self.grid).read_bytes()).hexdigest(),
+            "algorithm": self.algorithm,
+            "trial": self.trial,
+            "protocol": asdict(self.experiment.protocol),
+            "learning": asdict(self.experiment.learning),
+            "run": self.run_id,
+        }
+        return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def default_run_id(grid: str, algorithm: str, seed: int, trial: int) -> str:
+    """The run id processes agree on when none is given: grid-algorithm-seed-trial."""
+    from pathlib import Path as _P
+
+    return f"{_P(grid).stem}-{algorithm}-s{seed}-t{trial}"

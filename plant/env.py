@@ -20,7 +20,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 from gymnasium import spaces as gspaces
-from pettingzoo import ParallelEnv
+from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils import parallel_to_aec
 
 from plant import spaces
@@ -46,12 +46,12 @@ class GridParallelEnv(ParallelEnv):
                              f"{', '.join(self.metadata['render_modes'])} or None")
         self.grid = grid if isinstance(grid, Grid) else load_grid(grid)
         self.episode_steps = int(episode_steps)
-        self.seed, self.trial = int(seed), int(trial)
+        self.rng_seed, self.trial = int(seed), int(trial)
         self.raw_observations = raw_observations
         self.render_mode = render_mode
         self.possible_agents = list(self.grid.distributors)
         self.agents: list[str] = []
-        self._sim = PlantSim(self.grid, self.seed, np.array([self.trial]))
+        self._sim = PlantSim(self.grid, self.rng_seed, np.array([self.trial]))
         vw = self._sim.views
         # Views of each agent in canonical line order (views are sorted by owner, then line id).
         self._agent_views = [np.flatnonzero(vw.owner == i) for i in range(self.grid.n_dist)]
@@ -106,7 +106,7 @@ class GridParallelEnv(ParallelEnv):
         if seed is not None:
             if seed < 0:
                 raise ValueError(f"seed must be >= 0, got {seed}")
-            self.seed, rebuild = int(seed), True
+            self.rng_seed, rebuild = int(seed), True
         if options.get("trial") is not None:
             if options["trial"] < 0:
                 raise ValueError(f"trial must be >= 0, got {options['trial']}")
@@ -114,7 +114,7 @@ class GridParallelEnv(ParallelEnv):
             self.trial = int(options["trial"])
         if rebuild:
             # The reset key of PlantSim is fixed at construction from (seed, trial).
-            self._sim = PlantSim(self.grid, self.seed, np.array([self.trial]))
+            self._sim = PlantSim(self.grid, self.rng_seed, np.array([self.trial]))
         if options.get("tick") is not None:
             start = int(options["tick"])
             if start < 0:
@@ -134,7 +134,7 @@ class GridParallelEnv(ParallelEnv):
         self.episode_step = 0
         self._started = True
         self.agents = list(self.possible_agents)
-        infos = {a: {"tick": start, "episode_step": 0, "seed": self.seed, "trial": self.trial}
+        infos = {a: {"tick": start, "episode_step": 0, "seed": self.rng_seed, "trial": self.trial}
                  for a in self.agents}
         if self.render_mode == "human":
             self.render()
@@ -194,6 +194,11 @@ class GridParallelEnv(ParallelEnv):
         return np.concatenate([self._sim.v_bus[0], self._sim.level[0].astype(np.float64)])
 
     @property
+    def state_names(self) -> list[str]:
+        """Label of each entry of `state()`: "V:<bus>" voltages, then "k:<line id>" resistor levels."""
+        return [f"V:{n}" for n in self.grid.bus_names] + [f"k:{lid}" for lid in self.grid.line_ids]
+
+    @property
     def levels(self) -> np.ndarray:
         """(L,) current resistor levels, lines in ascending id order."""
         return self._sim.level[0].copy()
@@ -236,6 +241,6 @@ def parallel_env(grid: str | os.PathLike | Grid = "B", **options: Any) -> GridPa
     return GridParallelEnv(grid, **options)
 
 
-def env(grid: str | os.PathLike | Grid = "B", **options: Any):
+def env(grid: str | os.PathLike | Grid = "B", **options: Any) -> AECEnv:
     """The same environment in PettingZoo's AEC (turn-by-turn) form."""
     return parallel_to_aec(parallel_env(grid, **options))

@@ -5,8 +5,8 @@ from __future__ import annotations
 import os
 import tomllib
 from dataclasses import dataclass, field
-from functools import cached_property
 from enum import IntEnum
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -301,7 +301,7 @@ def grid_from_dict(doc: dict, source: str = "<memory>") -> Grid:
     provs = tuple(e["id"] for e in entries["providers"])
     bus_names = dists + cities + provs
     bus_of = {nm: i for i, nm in enumerate(bus_names)}
-    n_dist, n_city = len(dists), len(cities)
+    n_dist = len(dists)
 
     lines = sorted(entries["lines"], key=lambda e: e["id"])
     seen_ids: set[int] = set()

@@ -1,0 +1,154 @@
+"""What every process of a distributed run shares: its session, inbox, publishers, token and log."""
+
+from __future__ import annotations
+
+import queue
+import resource
+import signal
+import time
+import uuid
+from collections import Counter
+from dataclasses import dataclass
+
+import zenoh
+
+from dvf import wire
+from dvf.transport import TransportConfig, open_session
+
+
+@dataclass(frozen=True)
+class Item:
+    """One sample pulled from the inbox: its subscription tag, key, payload, and whether it is a delete."""
+
+    tag: str
+    key: str
+    payload: bytes
+    delete: bool
+
+
+class Stop(Exception):
+    """Raised in the main thread on SIGINT/SIGTERM so that sessions close cleanly."""
+
+
+def install_signal_handlers() -> None:
+    """SIGTERM and SIGINT raise Stop in the main thread (zenoh sessions then close via `with`)."""
+
+    def handler(signum, frame):  # noqa: ARG001
+        raise Stop(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+class Service:
+    """A process's Zenoh edge: subscriptions feed one queue read by the main thread only.
+
+    Callbacks only enqueue bytes (no decoding or numpy in zenoh's threads). Use as a context
+    manager: leaving it undeclares everything and closes the session, which a zenoh process
+    needs in order to exit at all.
+    """
+
+    def __init__(self, tc: TransportConfig, run: str, role: str, ident: str) -> None:
+        self.keys = wire.Keys(run)
+        self.role, self.ident = role, ident
+        self.instance = uuid.uuid4().hex[:12]
+        self.tc = tc
+        self.session: zenoh.Session | None = None
+        self._q: queue.SimpleQueue[Item] = queue.SimpleQueue()
+        self._entities: list = []
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self.bad: Counter[str] = Counter()  # dropped messages by reason
+
+    def __enter__(self) -> Service:
+        self.session = open_session(self.tc)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for e in reversed(self._entities):
+            try:
+                e.undeclare()
+            except Exception:  # noqa: BLE001,S110 - best effort on the way out
+                pass
+        self._entities.clear()
+        self._pubs.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    # ---- receiving ---------------------------------------------------------------------------
+    def subscribe(self, key: str, tag: str) -> None:
+        """Deliver samples on `key` to the inbox under `tag`."""
+        q = self._q
+
+        def cb(s: zenoh.Sample) -> None:
+            q.put(Item(tag, str(s.key_expr), s.payload.to_bytes(), False))
+
+        # indirect=False: run on zenoh's own thread (no extra Python thread and wake-up per sample);
+        # safe because the callback only enqueues.
+        self._entities.append(self.session.declare_subscriber(key, zenoh.handlers.Callback(cb, indirect=False)))
+
+    def watch_liveliness(self, key: str, tag: str = "alive") -> None:
+        """Deliver liveliness joins (and leaves, as deletes) under `key`, present ones first."""
+        q = self._q
+
+        def cb(s: zenoh.Sample) -> None:
+            q.put(Item(tag, str(s.key_expr), b"", s.kind == zenoh.SampleKind.DELETE))
+
+        self._entities.append(self.session.liveliness().declare_subscriber(
+            key, zenoh.handlers.Callback(cb, indirect=False), history=True))
+
+    def get(self, timeout: float) -> Item | None:
+        """Next inbox item, or None after `timeout` seconds."""
+        try:
+            return self._q.get(timeout=max(0.0, timeout))
+        except queue.Empty:
+            return None
+
+    def decode(self, item: Item, kind: type[wire.Msg] | None = None) -> wire.Msg | None:
+        """The message of an item, or None (counted in `bad`) if it breaks the contract."""
+        try:
+            return wire.decode(item.payload, self.keys.run, kind)
+        except wire.WireError as e:
+            self.bad[str(e).split(" ")[0].rstrip(":")] += 1
+            return None
+
+    # ---- sending -----------------------------------------------------------------------------
+    def publisher(self, key: str) -> zenoh.Publisher:
+        """A declared publisher; BLOCK congestion control, since a dropped tick message stalls a run."""
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                 priority=zenoh.Priority.REAL_TIME, express=True)
+            self._pubs[key] = pub
+            self._entities.append(pub)
+        return pub
+
+    def put(self, key: str, msg: wire.Msg) -> None:
+        """Publish a message on a key."""
+        self.publisher(key).put(wire.encode(msg))
+
+    def log(self, tick: int, event: str, **data) -> None:
+        """Publish an event on this process's log key (the orchestrator records it)."""
+        self.put(self.keys.log(self.role, self.ident),
+                 wire.Log(self.keys.run, tick, self.ident, event=event, data=data))
+
+    def announce(self) -> None:
+        """Declare this instance's liveliness token (after every subscription is declared)."""
+        key = self.keys.alive(self.role, self.ident, self.instance)
+        self._entities.append(self.session.liveliness().declare_token(key))
+
+
+def cpu_seconds() -> float:
+    """User + system CPU seconds of this process so far (all threads, zenoh's included)."""
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return round(ru.ru_utime + ru.ru_stime, 3)
+
+
+def wait_until(cond, timeout: float, poll: float = 0.005) -> bool:
+    """Poll `cond()` until true or `timeout` seconds pass; returns the last value."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(poll)
+    return True

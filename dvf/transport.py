@@ -1,0 +1,91 @@
+"""The only builder of Zenoh configs and sessions: modes, endpoints, scouting, lease, clear errors."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+
+class TransportError(RuntimeError):
+    """A session that cannot be opened or cannot reach its peers; the message names the fix."""
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    """How a process joins the Zenoh network."""
+
+    mode: str = "peer"  # peer | client | router
+    listen: tuple[str, ...] = ()  # endpoints to listen on, e.g. tcp/127.0.0.1:7447
+    connect: tuple[str, ...] = ()  # endpoints to connect to
+    lease_ms: int = 1000  # ms; how soon others notice this process frozen or cut off
+    connect_timeout_s: float = 10.0  # s; how long to wait for a connect endpoint to answer
+    config_file: str | None = None  # a zenoh JSON5 config applied first (TLS, ACL, credentials)
+    extra: tuple[tuple[str, str], ...] = field(default_factory=tuple)  # (key, JSON5 value) overrides
+
+
+def zenoh_config(tc: TransportConfig) -> zenoh.Config:
+    """A zenoh.Config for tc; multicast scouting is always off (explicit endpoints only)."""
+    if tc.mode not in ("peer", "client", "router"):
+        raise TransportError(f"zenoh mode {tc.mode!r}: use peer, client or router")
+    try:
+        conf = zenoh.Config.from_file(tc.config_file) if tc.config_file else zenoh.Config()
+    except Exception as e:  # noqa: BLE001 - zenoh raises ZError
+        raise TransportError(f"zenoh config {tc.config_file}: {e}; fix the file (JSON5)") from None
+    conf.insert_json5("mode", json.dumps(tc.mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if tc.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(tc.listen)))
+    if tc.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(tc.connect)))
+        if tc.mode == "client":
+            # Block until a router answers rather than failing at once (start order does not matter).
+            conf.insert_json5("connect/timeout_ms", json.dumps(int(tc.connect_timeout_s * 1000)))
+    conf.insert_json5("transport/link/tx/lease", json.dumps(int(tc.lease_ms)))
+    for k, v in tc.extra:
+        try:
+            conf.insert_json5(k, v)
+        except Exception as e:  # noqa: BLE001
+            raise TransportError(f"zenoh config key {k}={v}: {e}") from None
+    return conf
+
+
+def open_session(tc: TransportConfig) -> zenoh.Session:
+    """Open a session; with connect endpoints, wait until one answers or raise TransportError."""
+    try:
+        session = zenoh.open(zenoh_config(tc))
+    except TransportError:
+        raise
+    except Exception as e:  # noqa: BLE001 - zenoh raises ZError
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise TransportError(f"cannot open a zenoh session ({msg}); check --listen/--connect "
+                             f"({', '.join(tc.listen + tc.connect) or 'none'}): a port in use or a "
+                             f"router that is not running") from None
+    if tc.connect:
+        deadline = time.monotonic() + tc.connect_timeout_s
+        while not (session.info.peers_zid() or session.info.routers_zid()):
+            if time.monotonic() > deadline:
+                session.close()
+                raise TransportError(f"no zenoh peer answered at {', '.join(tc.connect)} within "
+                                     f"{tc.connect_timeout_s:g} s; start that process first or fix --connect")
+            time.sleep(0.01)
+    return session
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """A tcp endpoint on a port that is free now (the kernel picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return f"tcp/{host}:{s.getsockname()[1]}"
+
+
+def write_json5(path: Path, tc: TransportConfig) -> None:
+    """Write tc as a standalone zenoh JSON5 config (for processes started by hand)."""
+    doc = {"mode": tc.mode, "scouting": {"multicast": {"enabled": False}},
+           "listen": {"endpoints": list(tc.listen)}, "connect": {"endpoints": list(tc.connect)},
+           "transport": {"link": {"tx": {"lease": tc.lease_ms}}}}
+    path.write_text(json.dumps(doc, indent=2))

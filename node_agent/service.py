@@ -1,0 +1,222 @@
+"""The node process: one distributor that senses, acts and learns locally, talking to neighbours only."""
+
+from __future__ import annotations
+
+import hashlib
+import time
+
+import numpy as np
+
+from dvf import wire
+from dvf.service import Service, Stop, cpu_seconds, install_signal_handlers
+from dvf.transport import TransportConfig
+from node_agent.agent import TabularAgents
+from node_agent.qlearning import weighted_sum
+from node_agent.weights import needs_neighbours, weight_rows
+from orchestrator.config import RunConfig
+from plant import spaces
+from plant.grid import load_grid
+
+HELLO_EVERY_S = 0.5
+AHEAD_TICKS = 2  # buffer neighbour messages at most this far ahead; further ones are dropped
+
+
+class Node:
+    """A distributor's tick loop: obs(t) -> act and publish -> neighbours' values -> learn t-1."""
+
+    def __init__(self, svc: Service, rc: RunConfig, name: str) -> None:
+        self.svc, self.rc, self.name = svc, rc, name
+        self.keys = svc.keys
+        self.grid = load_grid(rc.grid)
+        self.i = self.grid.node_index(name)
+        self.p = rc.experiment.protocol
+        g, i = self.grid, self.i
+        self.n = g.n_dist
+        self.neighbours = tuple(g.distributors[j] for j in g.neighbours[i])
+        self.views = spaces.views(g).select(np.array([i]))
+        self.lines = tuple(int(g.line_ids[li]) for li in self.views.line)
+        self.agents = TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], self.p.seed, [rc.trial],
+                                    rc.experiment.learning, self.p.learn_steps)
+        self.need_r, self.need_v = needs_neighbours(rc.algorithm)
+        self.n_states = int(g.n_states[i])
+        self.alive: dict[str, set[str]] = {}
+        self.obs: dict[int, wire.Obs] = {}
+        self.nb: dict[int, dict[str, wire.Neighbour]] = {}
+        self.grw: dict[int, float] = {}
+        self.started = False
+        self.stopped = False
+        self.t = 0
+        self.updates = 0
+        self.partial_ticks = 0
+
+    def q_sha256(self) -> str:
+        """Digest of this node's table (float32 bytes, state-major)."""
+        return hashlib.sha256(self.agents.q.tobytes()).hexdigest()
+
+    # ---- inbox ---------------------------------------------------------------------------------
+    def _handle(self, item) -> None:
+        svc, t = self.svc, self.t
+        if item.tag == "alive":
+            try:
+                role, ident, inst = self.keys.parse_alive(item.key)
+            except wire.WireError:
+                return
+            live = self.alive.setdefault(f"{role}/{ident}", set())
+            (live.discard if item.delete else live.add)(inst)
+            return
+        if item.tag == "ctl":
+            m = svc.decode(item, wire.Control)
+            if m is not None and m.sender == "orchestrator":
+                self.started = True
+                self.stopped = self.stopped or m.cmd == "stop"
+            return
+        if item.tag == "obs":
+            m = svc.decode(item, wire.Obs)
+            if m is None:
+                return
+            if m.sender != "plant":
+                svc.bad["spoof"] += 1
+            elif m.tick < t:
+                svc.bad["stale"] += 1
+            elif m.tick > t + AHEAD_TICKS:
+                svc.bad["future"] += 1
+            elif not all(0 <= x < self.n_states for x in (m.state, m.state if m.act_state is None else m.act_state)):
+                svc.bad["bad-state"] += 1
+            else:
+                self.obs[m.tick] = m
+            return
+        if item.tag == "reward":
+            m = svc.decode(item, wire.GlobalReward)
+            if m is None:
+                return
+            if m.sender != "plant":
+                svc.bad["spoof"] += 1
+            elif t <= m.tick <= t + AHEAD_TICKS:
+                self.grw[m.tick] = m.reward
+            else:
+                svc.bad["stale" if m.tick < t else "future"] += 1
+            return
+        if item.tag == "nb":
+            m = svc.decode(item, wire.Neighbour)
+            if m is None:
+                return
+            key_node = item.key.rsplit("/", 1)[-1]
+            if m.sender != key_node:
+                svc.bad["spoof"] += 1
+            elif m.sender not in self.neighbours:
+                svc.bad["unknown-sender"] += 1
+            elif m.tick < t and (m.tick - 1 >= self.p.learn_steps or not (self.need_r or self.need_v)):
+                pass  # not needed: no learning at that tick (evaluation), nothing to count
+            elif not t <= m.tick <= t + AHEAD_TICKS:
+                svc.bad["stale" if m.tick < t else "future"] += 1
+            else:
+                self.nb.setdefault(m.tick, {})[m.sender] = m
+
+    def _wait(self, ready, timeout: float | None) -> bool:
+        """Pump the inbox until ready() or timeout (None: until stopped); returns ready()."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not ready():
+            if self.stopped:
+                return False
+            wait = 0.5 if deadline is None else deadline - time.monotonic()
+            if wait <= 0:
+                return ready()
+            item = self.svc.get(min(wait, 0.5))
+            if item is not None:
+                self._handle(item)
+        return True
+
+    # ---- the run -------------------------------------------------------------------------------
+    def run(self) -> int:
+        """Announce, wait for peers, then follow the plant tick by tick; returns an exit code."""
+        svc, keys = self.svc, self.keys
+        svc.subscribe(keys.obs(self.name), "obs")
+        if self.need_r or self.need_v:
+            for j in self.neighbours:
+                svc.subscribe(keys.nb(j), "nb")
+        if self.rc.algorithm == "global":
+            svc.subscribe(keys.reward, "reward")
+        svc.subscribe(keys.ctl, "ctl")
+        svc.watch_liveliness(keys.alive_all)
+        svc.publisher(keys.req(self.name))
+        svc.publisher(keys.nb(self.name))
+        svc.announce()
+        # Ready once the plant and every neighbour are seen (their subscriptions are then known here).
+        needed = ["plant/plant", *(f"node/{j}" for j in self.neighbours)]
+        last = 0.0
+        while not (self.started or self.obs):
+            if self.stopped:
+                return 0
+            if all(self.alive.get(k) for k in needed) and time.monotonic() - last > HELLO_EVERY_S:
+                svc.log(0, "ready", digest=self.rc.digest(), instance=svc.instance)
+                last = time.monotonic()
+            item = svc.get(0.05)
+            if item is not None:
+                self._handle(item)
+        wr, wv = weight_rows(self.rc.algorithm, self.i, self.grid.neighbours[self.i], self.n)
+        s_prev = a_prev = None
+        while True:
+            t = self.t
+            need_grw = self.rc.algorithm == "global" and t > 0
+            if not self._wait(lambda t=t, g=need_grw: t in self.obs and (not g or t in self.grw), None):
+                break
+            o = self.obs.pop(t)
+            s = np.array([[o.state]])
+            if o.final:
+                v = self.agents.values(s)
+                a = None
+            else:
+                s_act = s if o.act_state is None else np.array([[o.act_state]])
+                a, v_act = self.agents.act(t, s_act)
+                v = v_act if o.act_state is None else self.agents.values(s)
+                req = spaces.requests(self.views, a)[0]
+                svc.put(keys.req(self.name), wire.Request(keys.run, t, self.name, lines=self.lines,
+                                                          requests=tuple(int(x) for x in req)))
+            svc.put(keys.nb(self.name), wire.Neighbour(keys.run, t, self.name, value=float(v[0, 0]),
+                                                       reward=o.reward))
+            if t > 0 and t - 1 < self.p.learn_steps:
+                self._learn(t, o, float(v[0, 0]), s_prev, a_prev, wr, wv)
+            self.obs = {k: m for k, m in self.obs.items() if k > t}
+            self.nb = {k: m for k, m in self.nb.items() if k > t}
+            self.grw = {k: m for k, m in self.grw.items() if k > t}
+            if o.final:
+                break
+            s_prev, a_prev = s_act, a
+            self.t = t + 1
+        svc.log(self.t, "bye", q_sha256=self.q_sha256(), updates=self.updates, partial_ticks=self.partial_ticks,
+                bad=dict(svc.bad), cpu_s=cpu_seconds())
+        return 0
+
+    def _learn(self, t: int, o: wire.Obs, v_own: float, s_prev, a_prev, wr, wv) -> None:
+        """Update Q[x_{t-1}, a_{t-1}] once the neighbour terms of tick t are here (or time out)."""
+        if self.need_r or self.need_v:
+            complete = self._wait(lambda: len(self.nb.get(t, {})) == len(self.neighbours), self.rc.tick_timeout_s)
+            if not complete:
+                # Missing neighbours are treated as absent: F over the ones that reported.
+                self.partial_ticks += 1
+                got = list(self.nb.get(t, {}))
+                wr, wv = weight_rows(self.rc.algorithm, self.i, [self.grid.node_index(j) for j in got], self.n)
+        r_vec = np.zeros((1, self.n))
+        v_vec = np.zeros((1, self.n))
+        r_vec[0, self.i], v_vec[0, self.i] = o.reward, v_own
+        for j, m in self.nb.get(t, {}).items():
+            k = self.grid.node_index(j)
+            r_vec[0, k] = m.reward if m.reward is not None else 0.0
+            v_vec[0, k] = m.value
+        if self.rc.algorithm == "global":
+            reward_term = np.array([[self.grw.pop(t)]])
+        else:
+            reward_term = weighted_sum(wr[None, None, :], r_vec)
+        value_term = weighted_sum(wv[None, None, :], v_vec)
+        self.agents.learn(t - 1, s_prev, a_prev, reward_term, value_term)
+        self.updates += 1
+
+
+def main(tc: TransportConfig, rc: RunConfig, name: str) -> int:
+    """Run one distributor of a distributed run (`dvf node --id NAME`)."""
+    install_signal_handlers()
+    try:
+        with Service(tc, rc.run_id, "node", name) as svc:
+            return Node(svc, rc, name).run()
+    except Stop:
+        return 0

@@ -1,0 +1,7 @@
+"""`python -m orchestrator` = `dvf orchestrator`."""
+
+import sys
+
+from dvf.cli import main
+
+sys.exit(main(["orchestrator", *sys.argv[1:]]))

@@ -1,0 +1,76 @@
+"""`dvf up`: start the orchestrator, the plant and one process per distributor on this machine."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from dvf.transport import free_tcp_endpoint
+from plant.grid import load_grid
+
+STOP_GRACE_S = 10.0
+
+
+def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str) -> list[dict]:
+    """[{role, id, argv}] of every process of a local run; any can be restarted by hand from argv."""
+    g = load_grid(grid)
+    py = [sys.executable, "-m"]
+    peer = ["--connect", endpoint, "--listen", "tcp/127.0.0.1:0"]
+    rows = [{"role": "orchestrator", "id": "orchestrator",
+             "argv": [*py, "orchestrator", *common, "--listen", endpoint, "--out", str(out_dir)]},
+            {"role": "plant", "id": "plant", "argv": [*py, "plant", *common, *peer]}]
+    rows += [{"role": "node", "id": d, "argv": [*py, "node_agent", "--id", d, *common, *peer]} for d in g.distributors]
+    return rows
+
+
+def up(grid: str, common: list[str], out_dir: Path, endpoint: str | None = None) -> int:
+    """Run every process of one run until the orchestrator ends; returns its exit code."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    logs = out_dir / "logs"
+    logs.mkdir(exist_ok=True)
+    for f in ("events.jsonl",):
+        (out_dir / f).unlink(missing_ok=True)
+    endpoint = endpoint or free_tcp_endpoint()
+    rows = process_table(grid, common, out_dir, endpoint)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    procs: list[subprocess.Popen] = []
+    files = []
+    try:
+        for row in rows:
+            if row["role"] == "orchestrator":
+                p = subprocess.Popen(row["argv"], env=env, stdout=sys.stdout, stderr=sys.stderr)
+            else:
+                f = (logs / f"{row['role']}-{row['id']}.log").open("w")
+                files.append(f)
+                p = subprocess.Popen(row["argv"], env=env, stdout=f, stderr=subprocess.STDOUT)
+            row["pid"] = p.pid
+            procs.append(p)
+        (out_dir / "pids.json").write_text(json.dumps(rows, indent=1))
+        rc = procs[0].wait()
+        _stop(procs[1:], grace=STOP_GRACE_S)
+        return rc
+    except KeyboardInterrupt:
+        _stop(procs, grace=STOP_GRACE_S)
+        return 130
+    finally:
+        for f in files:
+            f.close()
+
+
+def _stop(procs: list[subprocess.Popen], grace: float) -> None:
+    """Let processes end by themselves, then SIGTERM (clean close), then SIGKILL."""
+    deadline = time.monotonic() + grace
+    for sig in (None, signal.SIGTERM, signal.SIGKILL):
+        for p in procs:
+            if p.poll() is None and sig is not None:
+                p.send_signal(sig)
+        while time.monotonic() < deadline and any(p.poll() is None for p in procs):
+            time.sleep(0.05)
+        if all(p.poll() is not None for p in procs):
+            return
+        deadline = time.monotonic() + 3.0

@@ -1,0 +1,209 @@
+"""The orchestrator process: admits processes, grants ticks, runs the phases, logs, writes the summary."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dvf import wire
+from dvf.service import Service, Stop, cpu_seconds, install_signal_handlers
+from dvf.transport import TransportConfig
+from orchestrator.config import RunConfig
+from orchestrator.engine import RunSpec
+from orchestrator.experiment import record, write_summary
+from plant.grid import load_grid
+
+WINDOW = 256  # ticks the plant may run ahead of the last cost the orchestrator has logged
+BYE_TIMEOUT_S = 5.0
+
+
+class OrchestratorError(RuntimeError):
+    """A run that cannot go on; the message names the cause and the fix."""
+
+
+class EventLog:
+    """events.jsonl: one JSON object per line, flushed as written."""
+
+    def __init__(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.f = path.open("a", buffering=1)
+        self.t0 = time.time()
+
+    def write(self, event: str, **data) -> None:
+        """Append one event with a wall-clock timestamp."""
+        self.f.write(json.dumps({"time": round(time.time(), 6), "event": event, **data}) + "\n")
+
+    def close(self) -> None:
+        """Close the file."""
+        self.f.close()
+
+
+class Orchestrator:
+    """Admits the plant and every node, then paces the plant and records each tick's cost."""
+
+    def __init__(self, svc: Service, rc: RunConfig, out_dir: Path, progress: bool) -> None:
+        self.svc, self.rc, self.out = svc, rc, out_dir
+        self.keys = svc.keys
+        self.grid = load_grid(rc.grid)
+        self.p = rc.experiment.protocol
+        self.names = self.grid.distributors
+        self.events = EventLog(out_dir / "events.jsonl")
+        self.progress = progress
+        self.ready: dict[str, str] = {}  # "role/id" -> instance
+        self.byes: dict[str, dict] = {}
+        self.bad_reports: dict[str, dict] = {}
+
+    def _ctl(self, cmd: str, until: int) -> None:
+        self.svc.put(self.keys.ctl, wire.Control(self.keys.run, 0, "orchestrator", cmd=cmd, until=until,
+                                                 expected=self.names))
+
+    def _handle(self, item, costs: np.ndarray | None = None, held: list | None = None) -> None:
+        svc, ev = self.svc, self.events
+        if item.tag == "alive":
+            try:
+                role, ident, inst = self.keys.parse_alive(item.key)
+            except wire.WireError:
+                return
+            ev.write("leave" if item.delete else "join", role=role, id=ident, instance=inst)
+            return
+        if item.tag == "log":
+            m = svc.decode(item, wire.Log)
+            if m is None:
+                return
+            who = "/".join(item.key.split("/")[-2:])
+            if who.split("/")[-1] != m.sender:
+                svc.bad["spoof"] += 1
+                return
+            if m.event == "ready":
+                digest = m.data.get("digest")
+                if digest != self.rc.digest():
+                    raise OrchestratorError(
+                        f"{who} runs a different configuration (digest {digest}, mine {self.rc.digest()}); "
+                        f"start every process with the same --grid, --algorithm, --seed, --trial, steps and --run-id")
+                if who not in self.ready:
+                    ev.write("ready", who=who, instance=m.data.get("instance"))
+                self.ready[who] = str(m.data.get("instance"))
+            elif m.event == "bye":
+                self.byes[who] = m.data
+                ev.write("bye", who=who, tick=m.tick, **m.data)
+            else:
+                ev.write(m.event, who=who, tick=m.tick, **m.data)
+            return
+        if item.tag == "cost":
+            m = svc.decode(item, wire.Cost)
+            if m is None:
+                return
+            if m.sender != "plant":
+                svc.bad["spoof"] += 1
+            elif costs is not None and 0 <= m.tick and m.tick + len(m.costs) <= costs.size:
+                costs[m.tick : m.tick + len(m.costs)] = m.costs
+                for k, c in enumerate(m.costs):
+                    t = m.tick + k
+                    who = m.held.get(str(t))
+                    ev.write("cost", tick=t, cost=c, **({"held": who} if who else {}))
+                    if who and held is not None:
+                        held.append((t, who))
+
+    def run(self) -> int:
+        """Admit, run every tick, collect byes, write summary.json; returns an exit code."""
+        svc, keys, total = self.svc, self.keys, self.p.total_steps
+        svc.subscribe(keys.cost, "cost")
+        svc.subscribe(keys.log_all, "log")
+        svc.watch_liveliness(keys.alive_all)
+        svc.publisher(keys.ctl)
+        svc.announce()
+        self.events.write("run", run=keys.run, grid=self.grid.name, algorithm=self.rc.algorithm,
+                          trial=self.rc.trial, seed=self.p.seed, learn_steps=self.p.learn_steps,
+                          eval_steps=self.p.eval_steps, digest=self.rc.digest())
+        need = {"plant/plant", *(f"node/{n}" for n in self.names)}
+        deadline = time.monotonic() + self.rc.start_timeout_s
+        while not need <= set(self.ready):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                missing = sorted(need - set(self.ready))
+                raise OrchestratorError(f"still waiting for {', '.join(missing)} after {self.rc.start_timeout_s:g} s; "
+                                        f"start them with the same --run-id {keys.run} and --connect to this process")
+            item = svc.get(min(left, 0.5))
+            if item is not None:
+                self._handle(item)
+        t0 = time.perf_counter()
+        granted = min(total, WINDOW)
+        self._ctl("start", granted)
+        self.events.write("phase", phase="learn" if self.p.learn_steps else "eval", tick=0)
+        costs = np.full(total, np.nan)
+        held: list = []
+        done = 0
+        bar = _bar(total, self.progress, f"{self.grid.name}/{self.rc.algorithm}")
+        stall = max(10.0, 3 * self.rc.tick_timeout_s)
+        last_progress = time.monotonic()
+        while done < total:
+            item = svc.get(0.5)
+            if item is not None:
+                self._handle(item, costs, held)
+            new_done = done
+            while new_done < total and not np.isnan(costs[new_done]):
+                new_done += 1
+            if new_done > done:
+                if done < self.p.learn_steps <= new_done:
+                    self.events.write("phase", phase="eval", tick=self.p.learn_steps)
+                bar.update(new_done - done)
+                done = new_done
+                last_progress = time.monotonic()
+                if granted < total and granted - done < WINDOW // 2:
+                    granted = min(total, done + WINDOW)
+                    self._ctl("grant", granted)
+            elif time.monotonic() - last_progress > stall:
+                raise OrchestratorError(f"no tick completed for {stall:g} s (stuck at tick {done}); "
+                                        f"is the plant process alive? see events.jsonl")
+        bar.close()
+        wall = time.perf_counter() - t0
+        self._ctl("stop", total)
+        bye_deadline = time.monotonic() + BYE_TIMEOUT_S
+        while len(self.byes) < len(need) and time.monotonic() < bye_deadline:
+            item = svc.get(0.1)
+            if item is not None:
+                self._handle(item)
+        rec = record(self.grid.name, RunSpec(self.rc.algorithm, self.rc.trial), self.rc.experiment, costs)
+        nodes = {w.split("/")[1]: d for w, d in self.byes.items() if w.startswith("node/")}
+        bad = {w: d.get("bad", {}) for w, d in self.byes.items() if d.get("bad")}
+        if svc.bad:
+            bad["orchestrator/orchestrator"] = dict(svc.bad)
+        path = write_summary(self.out, self.rc.experiment, [rec], wall, extra={
+            "engine": "zenoh", "run_id": keys.run, "ticks_per_second": round(total / wall, 1) if wall else None,
+            "nodes": nodes, "held_ticks": len(held), "bad_messages": bad,
+            "cpu_seconds": {**{w: d.get("cpu_s") for w, d in self.byes.items()}, "orchestrator": cpu_seconds()}})
+        self.events.write("done", ticks=total, wall_seconds=round(wall, 3), summary=str(path))
+        if self.progress:
+            print(f"run {keys.run}: {total} ticks in {wall:.1f} s ({total / wall:,.0f} ticks/s), "
+                  f"eval avg cost {rec.eval_avg_cost}, wrote {path}", file=sys.stderr)
+        return 0
+
+
+def _bar(total: int, show: bool, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="tick", unit_scale=True, disable=not show, desc=desc, dynamic_ncols=True,
+                mininterval=0.5)
+
+
+def main(tc: TransportConfig, rc: RunConfig, out_dir: Path, progress: bool = True) -> int:
+    """Run the orchestrator of one distributed run (`dvf orchestrator`)."""
+    install_signal_handlers()
+    orch = None
+    try:
+        with Service(tc, rc.run_id, "orchestrator", "orchestrator") as svc:
+            orch = Orchestrator(svc, rc, out_dir, progress)
+            try:
+                return orch.run()
+            except (Stop, OrchestratorError):
+                orch._ctl("stop", 0)  # let the plant and nodes exit too
+                raise
+    except Stop:
+        return 130
+    finally:
+        if orch is not None:
+            orch.events.close()

@@ -1,0 +1,191 @@
+"""The plant process: owns the DC simulation, collects requests, arbitrates, solves, publishes."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from dvf import wire
+from dvf.service import Service, Stop, cpu_seconds, install_signal_handlers
+from dvf.transport import TransportConfig
+from node_agent.qlearning import weighted_sum
+from orchestrator.config import RunConfig
+from plant import spaces
+from plant.grid import load_grid
+from plant.sim import PlantSim
+
+HELLO_EVERY_S = 0.5
+COST_BATCH = 32  # ticks of cost per message to the orchestrator
+COST_FLUSH_S = 0.05  # s; flush a partial batch at least this often
+
+
+class Plant:
+    """The plant's tick loop over a Service; one run, batch of one."""
+
+    def __init__(self, svc: Service, rc: RunConfig) -> None:
+        self.svc, self.rc = svc, rc
+        self.keys = svc.keys
+        self.grid = load_grid(rc.grid)
+        self.p = rc.experiment.protocol
+        self.sim = PlantSim(self.grid, self.p.seed, np.array([rc.trial]))
+        vw = self.sim.views
+        self.names = self.grid.distributors
+        self.node_views = [np.flatnonzero(vw.owner == i) for i in range(self.grid.n_dist)]
+        self.node_lines = [tuple(self.grid.line_ids[li] for li in vw.line[v]) for v in self.node_views]
+        self.ones = np.ones((1, 1, self.grid.n_dist))
+        self.view_line_ids = [int(self.grid.line_ids[li]) for li in vw.line]
+        self.view_bounds = [*vw.starts.tolist(), int(vw.owner.size)]
+        self.granted = 0
+        self.expected: set[str] = set(self.names)
+        self.alive: dict[str, set[str]] = {}  # node -> live instances
+        self.started = False
+        self.stopped = False
+        self._costs: list[float] = []
+        self._held: dict[str, list[str]] = {}
+        self._cost_t0 = 0
+        self._last_flush = time.monotonic()
+
+    def _flush_costs(self) -> None:
+        if self._costs:
+            self.svc.put(self.keys.cost, wire.Cost(self.keys.run, self._cost_t0, "plant",
+                                                   costs=tuple(self._costs), held=self._held))
+            self._cost_t0 += len(self._costs)
+            self._costs, self._held = [], {}
+        self._last_flush = time.monotonic()
+
+    # ---- inbox handling ------------------------------------------------------------------------
+    def _handle(self, item, t: int, reqs: dict[str, wire.Request]) -> None:
+        if item.tag == "alive":
+            try:
+                role, ident, inst = self.keys.parse_alive(item.key)
+            except wire.WireError:
+                return
+            if role == "node":
+                live = self.alive.setdefault(ident, set())
+                (live.discard if item.delete else live.add)(inst)
+            return
+        if item.tag == "ctl":
+            m = self.svc.decode(item, wire.Control)
+            if m is None:
+                return
+            if m.sender != "orchestrator":
+                self.svc.bad["spoof"] += 1
+                return
+            if m.cmd == "stop":
+                self.stopped = True
+            else:
+                self.started = True
+                self.granted = max(self.granted, m.until)
+                self.expected = {n for n in m.expected if n in self.names}
+            return
+        if item.tag == "req":
+            m = self.svc.decode(item, wire.Request)
+            if m is None:
+                return
+            key_node = item.key.rsplit("/", 1)[-1]
+            if m.sender != key_node:
+                self.svc.bad["spoof"] += 1
+            elif m.sender not in self.names:
+                self.svc.bad["unknown-sender"] += 1
+            elif m.tick != t:
+                self.svc.bad["stale" if m.tick < t else "future"] += 1
+            elif m.lines != self.node_lines[self.names.index(m.sender)]:
+                self.svc.bad["wrong-lines"] += 1
+            else:
+                reqs[m.sender] = m
+
+    # ---- publishing ----------------------------------------------------------------------------
+    def _publish_obs(self, tick: int, s_next: np.ndarray, s_act: np.ndarray | None, r: np.ndarray | None,
+                     final: bool, v_bus: np.ndarray, level: np.ndarray) -> None:
+        vw = self.sim.views
+        run = self.keys.run
+        if r is not None and self.rc.algorithm == "global":
+            g = float(weighted_sum(self.ones, r)[0, 0])
+            self.svc.put(self.keys.reward, wire.GlobalReward(run, tick, "plant", reward=g))
+        other_v = v_bus[vw.other_bus].tolist()
+        lv = level[vw.line].tolist()
+        ids, bounds = self.view_line_ids, self.view_bounds
+        states, own_v = s_next.tolist(), v_bus.tolist()
+        acts = None if s_act is None else s_act.tolist()
+        rs = None if r is None else r[0].tolist()
+        for i, name in enumerate(self.names):
+            lo, hi = bounds[i], bounds[i + 1]
+            self.svc.put(self.keys.obs(name), wire.Obs(
+                run, tick, "plant", state=states[i], act_state=None if acts is None else acts[i],
+                reward=None if rs is None else rs[i], final=final, v_own_volt=own_v[i],
+                lines=tuple(zip(ids[lo:hi], other_v[lo:hi], lv[lo:hi], strict=True))))
+
+    def _hello(self, tick: int, event: str) -> None:
+        self.svc.log(tick, event, digest=self.rc.digest(), instance=self.svc.instance)
+
+    # ---- the run -------------------------------------------------------------------------------
+    def run(self) -> int:
+        """Wait for start, then tick until the end; returns an exit code."""
+        svc, keys, total = self.svc, self.keys, self.p.total_steps
+        svc.subscribe(keys.req("*"), "req")
+        svc.subscribe(keys.ctl, "ctl")
+        svc.watch_liveliness(keys.alive_all)
+        for name in self.names:
+            svc.publisher(keys.obs(name))
+        svc.announce()
+        last_hello = 0.0
+        dummy: dict = {}
+        # Start when the orchestrator says so and every expected node's token is seen here (its
+        # subscriptions, declared before its token, are then known to this session too).
+        while not (self.started and all(self.alive.get(n) for n in self.expected)):
+            if self.stopped:
+                return 0
+            if time.monotonic() - last_hello > HELLO_EVERY_S:
+                self._hello(0, "ready")
+                last_hello = time.monotonic()
+            item = svc.get(0.05)
+            if item is not None:
+                self._handle(item, -1, dummy)
+        self.sim.reset(0)
+        self._publish_obs(0, self.sim.node_states[0], None, None, total == 0, self.sim.v_bus[0], self.sim.level[0])
+        for t in range(total):
+            reqs: dict[str, wire.Request] = {}
+            deadline = time.monotonic() + self.rc.tick_timeout_s
+            while not self.stopped:
+                if self.granted > t and all(n in reqs for n in self.expected):
+                    break
+                if self._costs and (self.granted <= t or time.monotonic() - self._last_flush > COST_FLUSH_S):
+                    self._flush_costs()  # never sit on costs the orchestrator needs to grant more
+                wait = deadline - time.monotonic()
+                if wait <= 0 and self.granted > t:
+                    break  # missing requesters hold this tick
+                item = svc.get(wait if self.granted > t else 0.5)
+                if item is not None:
+                    self._handle(item, t, reqs)
+            if self.stopped:
+                break
+            req = np.zeros((1, self.sim.views.owner.size), dtype=np.int64)
+            for name, m in reqs.items():
+                req[0, self.node_views[self.names.index(name)]] = m.requests
+            held = tuple(sorted(set(self.names) - set(reqs)))
+            self.sim.apply(req)
+            r = self.sim.rewards
+            self._costs.append(float(spaces.step_cost(r)[0]))
+            if held:
+                self._held[str(t)] = list(held)
+            if len(self._costs) >= COST_BATCH or t + 1 == total:
+                self._flush_costs()
+            s_next, v_bus, level = self.sim.node_states[0], self.sim.v_bus[0], self.sim.level[0]
+            s_act = None
+            if (t + 1) % self.p.episode_steps == 0 and t + 1 < total:
+                self.sim.reset(t + 1)
+                s_act = self.sim.node_states[0]
+            self._publish_obs(t + 1, s_next, s_act, r, t + 1 == total, v_bus, level)
+        svc.log(total, "bye", bad=dict(svc.bad), cpu_s=cpu_seconds())
+        return 0
+
+
+def main(tc: TransportConfig, rc: RunConfig) -> int:
+    """Run the plant of one distributed run (`dvf plant`)."""
+    install_signal_handlers()
+    try:
+        with Service(tc, rc.run_id, "plant", "plant") as svc:
+            return Plant(svc, rc).run()
+    except Stop:
+        return 0

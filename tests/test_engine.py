@@ -1,0 +1,100 @@
+"""The in-process engine: batching, determinism, schedules, tie breaks, and that it learns."""
+
+import numpy as np
+import pytest
+
+from dvf import rng
+from node_agent import qlearning as ql
+from node_agent.config import LearningConfig
+from orchestrator.config import ExperimentConfig, ProtocolConfig, load_experiment
+from orchestrator.engine import LocalEngine, RunSpec
+from plant.grid import load_grid
+
+SHORT = ExperimentConfig(protocol=ProtocolConfig(learn_steps=900, eval_steps=300, episode_steps=300))
+
+
+def run(grid, specs, cfg=SHORT):
+    e = LocalEngine(load_grid(grid), cfg, specs)
+    return e.run(), e
+
+
+def test_batch_of_one_equals_its_row_in_a_batch():
+    specs = [RunSpec(a, t) for a in ("global", "local", "dreward", "dvf") for t in (0, 3)]
+    cost_all, e_all = run("B", specs)
+    for k in (0, 3, 6, 7):
+        cost_one, e_one = run("B", [specs[k]])
+        np.testing.assert_array_equal(cost_one[0], cost_all[k])
+        np.testing.assert_array_equal(e_one.agents.q[0], e_all.agents.q[k])
+
+
+def test_same_seed_same_series_other_seed_other_series():
+    a, _ = run("B", [RunSpec("dvf", 0)])
+    b, _ = run("B", [RunSpec("dvf", 0)])
+    np.testing.assert_array_equal(a, b)
+    other = ExperimentConfig(protocol=ProtocolConfig(learn_steps=900, eval_steps=300, seed=1))
+    c, _ = run("B", [RunSpec("dvf", 0)], other)
+    assert not np.array_equal(a, c)
+
+
+def test_trials_share_resets_across_algorithms():
+    # Common random numbers: the same trial sees the same episode starts whatever the algorithm.
+    _, e = run("B", [RunSpec("dvf", 2), RunSpec("local", 2), RunSpec("dvf", 1)], ExperimentConfig(
+        protocol=ProtocolConfig(learn_steps=0, eval_steps=1)))
+    lv = e.plant.reset_levels(600)
+    np.testing.assert_array_equal(lv[0], lv[1])
+    assert not np.array_equal(lv[0], lv[2])
+
+
+def test_schedules_follow_spec_section_6():
+    lc = LearningConfig()
+    assert lc.epsilon(0, 60000) == 1.0 and lc.epsilon(29999, 60000) == 1.0
+    assert lc.epsilon(45000, 60000) == pytest.approx(0.05**0.5)
+    assert lc.epsilon(59999, 60000) == pytest.approx(0.05, rel=1e-3)
+    assert lc.epsilon(60000, 60000) == 0.05
+    assert lc.alpha(0, 60000) == 0.1
+    assert lc.alpha(30000, 60000) == pytest.approx(0.1 * 0.1**0.5)
+    cfg = load_experiment()
+    assert cfg.protocol.learn_steps == 60000 and cfg.protocol.eval_steps == 60000 and cfg.learning.gamma == 0.95
+
+
+def test_ties_break_by_the_tie_stream():
+    rows = np.zeros((1, 4, 5))
+    rows[0, 1, [1, 3]] = 2.0  # node 1: two tied best actions
+    u = np.array([[0.0, 0.1, 0.99, 0.5]])
+    a = ql.greedy(rows, u)
+    np.testing.assert_array_equal(a[0], [0, 1, 4, 2])  # floor(u * n)-th tied action
+    a2 = ql.greedy(rows, np.array([[0.0, 0.6, 0.0, 0.0]]))
+    assert a2[0, 1] == 3
+
+
+def test_counter_based_draws_are_pure_and_uniform():
+    u1 = rng.uniform(0, 1, rng.Stream.EXPLORE, 2, np.arange(10000))
+    u2 = rng.uniform(0, 1, rng.Stream.EXPLORE, 2, np.arange(10000))
+    np.testing.assert_array_equal(u1, u2)
+    assert 0 <= u1.min() and u1.max() < 1 and abs(u1.mean() - 0.5) < 0.01
+    u3 = rng.uniform(0, 1, rng.Stream.TIE, 2, np.arange(10000))
+    assert abs(np.corrcoef(u1, u3)[0, 1]) < 0.05
+    # the batched form agrees with the scalar one
+    k = rng.key(0, np.array([[1], [2]]), rng.Stream.ACTION, np.array([[0, 1, 2]]))
+    np.testing.assert_array_equal(rng.uniform_from_key(k, 7)[1, 2], rng.uniform(0, 2, rng.Stream.ACTION, 2, 7))
+
+
+def test_learning_beats_a_random_policy_on_grid_b():
+    cfg = ExperimentConfig(protocol=ProtocolConfig(learn_steps=6000, eval_steps=1500))
+    specs = [RunSpec("dvf", t) for t in range(3)]
+    learned, _ = run("B", specs, cfg)
+    rand_cfg = load_experiment(None, ["protocol.learn_steps=6000", "protocol.eval_steps=1500",
+                                      "learning.eval_epsilon=1.0"])
+    randomly, _ = run("B", specs, rand_cfg)
+    ev_learned = learned[:, 6000:].mean()
+    ev_random = randomly[:, 6000:].mean()
+    assert ev_learned < 0.25 * ev_random, (ev_learned, ev_random)
+
+
+def test_memory_of_the_tables_is_bounded():
+    for name in ("A", "B", "C", "D"):
+        try:
+            g = load_grid(name)
+        except Exception:  # noqa: BLE001 - grid not shipped yet
+            continue
+        assert g.table_entries * 4 * 40 < 1.2e9, name  # 40 runs of one grid under 1.2 GB
