@@ -304,6 +304,13 @@ def cmd_up(args: argparse.Namespace) -> int:
     return code
 
 
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Learn grid B over Zenoh and compare with the in-process engine and the local baseline."""
+    from orchestrator.demo import demo
+
+    return demo(Path(args.out), args.grid, args.learn_steps, args.eval_steps)
+
+
 # ---- parser ------------------------------------------------------------------------------------
 
 
@@ -348,6 +355,13 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(p)
     p.add_argument("--out", default="runs/up", help="output directory (default runs/up)")
     p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("demo", help="learn grid B over Zenoh; compare with the engine and the local baseline")
+    p.add_argument("--grid", default="B", help="grid (default B)")
+    p.add_argument("--learn-steps", dest="learn_steps", type=int, default=15000, help="learning ticks (default 15000)")
+    p.add_argument("--eval-steps", dest="eval_steps", type=int, default=3000, help="evaluation ticks (default 3000)")
+    p.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
+    p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("orchestrator", help="the orchestrator process of a distributed run")
     _add_run(p)

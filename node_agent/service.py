@@ -105,8 +105,8 @@ class Node:
                 svc.bad["spoof"] += 1
             elif m.sender not in self.neighbours:
                 svc.bad["unknown-sender"] += 1
-            elif m.tick < t and (m.tick - 1 >= self.p.learn_steps or not (self.need_r or self.need_v)):
-                pass  # not needed: no learning at that tick (evaluation), nothing to count
+            elif m.tick < t and not 0 < m.tick <= self.p.learn_steps:
+                pass  # arrived after it could matter, but no update ever needed it (tick 0, evaluation)
             elif not t <= m.tick <= t + AHEAD_TICKS:
                 svc.bad["stale" if m.tick < t else "future"] += 1
             else:

@@ -50,6 +50,12 @@ def record(grid: str, spec: RunSpec, cfg: ExperimentConfig, cost: np.ndarray) ->
                      cost_sha256(cost))
 
 
+def _job_weight(job) -> float:
+    """Rough cost of a job: runs x views of its grid (kernels scale with both)."""
+    g = load_grid(job[0])
+    return len(job[1]) * (len(g.views) + g.n_dist)
+
+
 def _job(args) -> tuple[list[RunRecord], np.ndarray]:
     grid_name, cfg, specs, queue = args
     engine = LocalEngine(load_grid(grid_name), cfg, specs)
@@ -93,13 +99,17 @@ def run_experiment(cfg: ExperimentConfig, grids, algorithms, trials: int, worker
         with ctx.Manager() as mgr:
             q = mgr.Queue()
             with ctx.Pool(min(workers, len(jobs))) as pool:
-                pending = pool.map_async(_job, [(g, cfg, s, q) for g, s in jobs])
+                # Biggest jobs first, one at a time: the workers finish together.
+                order = sorted(range(len(jobs)), key=lambda k: -_job_weight(jobs[k]))
+                pending = pool.map_async(_job, [(jobs[k][0], cfg, jobs[k][1], q) for k in order], chunksize=1)
                 while not pending.ready() or not q.empty():
                     try:
                         bar.update(q.get(timeout=0.2))
                     except Exception:  # noqa: BLE001 - queue.Empty from a manager proxy
                         pass
-                results = pending.get()
+                results = [None] * len(jobs)
+                for k, res in zip(order, pending.get(), strict=True):
+                    results[k] = res
     bar.close()
     records, curves = [], {}
     for (g, _), (recs, cur) in zip(jobs, results, strict=True):

@@ -1,0 +1,164 @@
+"""Benchmark of the in-process engine on the paper's whole protocol, against a per-run, per-node loop.
+
+Usage: python bench/engine.py [--quick] [--workers 2]
+
+Prints wall time, run-ticks per second and peak memory (all processes) of Table 1's experiment
+(4 grids x 4 algorithms x 10 trials x 120000 ticks by default), then a baseline measured in the
+same run: the same kernels driven one run and one node at a time (as a naive port of the
+distributed node would), on a shorter run, checked to give the same costs, and the speed ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from node_agent.agent import TabularAgents  # noqa: E402
+from node_agent.qlearning import weighted_sum  # noqa: E402
+from node_agent.weights import weight_rows  # noqa: E402
+from orchestrator.config import ExperimentConfig, ProtocolConfig, load_experiment  # noqa: E402
+from orchestrator.engine import LocalEngine, RunSpec  # noqa: E402
+from orchestrator.experiment import run_experiment  # noqa: E402
+from plant import spaces  # noqa: E402
+from plant.grid import load_grid  # noqa: E402
+from plant.sim import PlantSim  # noqa: E402
+
+
+class RssSampler:
+    """Peak of the summed resident memory of this process and all its descendants."""
+
+    def __init__(self, every: float = 0.2) -> None:
+        self.peak = 0
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, args=(every,), daemon=True)
+
+    def _tree_rss(self) -> int:
+        total, me = 0, os.getpid()
+        for d in Path("/proc").iterdir():
+            if not d.name.isdigit():
+                continue
+            try:
+                st = (d / "stat").read_text().split()
+                pid = int(st[0])
+                if pid == me or self._descends(pid, me):
+                    total += int(st[23]) * os.sysconf("SC_PAGE_SIZE")
+            except (OSError, IndexError, ValueError):
+                continue
+        return total
+
+    @staticmethod
+    def _descends(pid: int, root: int) -> bool:
+        for _ in range(16):
+            try:
+                pid = int(Path(f"/proc/{pid}/stat").read_text().split()[3])
+            except (OSError, ValueError):
+                return False
+            if pid == root:
+                return True
+            if pid <= 1:
+                return False
+        return False
+
+    def _run(self, every: float) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, self._tree_rss())
+            self._stop.wait(every)
+
+    def __enter__(self) -> RssSampler:
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._t.join()
+
+
+def per_node_loop(grid_name: str, cfg: ExperimentConfig, spec: RunSpec) -> np.ndarray:
+    """One run with the same kernels, one node at a time (batch of one everywhere)."""
+    g = load_grid(grid_name)
+    p = cfg.protocol
+    plant = PlantSim(g, p.seed, np.array([spec.trial]))
+    vw = spaces.views(g)
+    nodes = []
+    for i in range(g.n_dist):
+        ag = TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], p.seed, [spec.trial], cfg.learning, p.learn_steps)
+        wr, wv = weight_rows(spec.algorithm, i, g.neighbours[i], g.n_dist)
+        nodes.append((ag, vw.select(np.array([i])), wr[None, None], wv[None, None]))
+    cost = np.zeros(p.total_steps)
+    plant.reset(0)
+    s = plant.node_states
+    acts = [nodes[i][0].act(0, s[:, [i]])[0] for i in range(g.n_dist)]
+    for t in range(p.total_steps):
+        req = np.zeros((1, vw.owner.size), dtype=np.int64)
+        for i, (_ag, vwi, _wr, _wv) in enumerate(nodes):
+            req[0, vw.owner == i] = spaces.requests(vwi, acts[i])[0]
+        plant.apply(req)
+        r = plant.rewards
+        cost[t] = spaces.step_cost(r)[0]
+        s_tp1 = plant.node_states
+        boundary = (t + 1) % p.episode_steps == 0 and t + 1 < p.total_steps
+        v = np.array([[nodes[i][0].values(s_tp1[:, [i]])[0, 0] for i in range(g.n_dist)]])
+        if boundary:
+            plant.reset(t + 1)
+        s_act = plant.node_states if boundary else s_tp1
+        new_acts = [nodes[i][0].act(t + 1, s_act[:, [i]])[0] if t + 1 < p.total_steps else acts[i]
+                    for i in range(g.n_dist)]
+        for i, (ag, _vwi, wr, wv) in enumerate(nodes):
+            ag.learn(t, s[:, [i]], acts[i], weighted_sum(wr, r), weighted_sum(wv, v))
+        s, acts = s_act, new_acts
+    return cost
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="a tenth of the protocol (for a smoke run)")
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--baseline-steps", type=int, default=3000)
+    a = ap.parse_args()
+    cfg = load_experiment()
+    if a.quick:
+        cfg = ExperimentConfig(protocol=ProtocolConfig(learn_steps=6000, eval_steps=6000), learning=cfg.learning)
+    p = cfg.protocol
+    runs = len(cfg.grids) * len(cfg.algorithms) * p.trials
+    with RssSampler() as rss:
+        recs, _, wall = run_experiment(cfg, cfg.grids, cfg.algorithms, p.trials, workers=a.workers,
+                                       show_progress=False)
+    run_ticks = runs * p.total_steps
+    print(f"engine: {runs} runs x {p.total_steps} ticks ({', '.join(cfg.grids)}; {a.workers} workers): "
+          f"wall {wall:.1f} s, {run_ticks / wall:,.0f} run-ticks/s, peak memory {rss.peak / 2**30:.2f} GiB")
+
+    # Baseline, same process, same kernels, one run and one node at a time, on a shorter run.
+    short = ExperimentConfig(protocol=ProtocolConfig(learn_steps=a.baseline_steps * 2 // 3,
+                                                     eval_steps=a.baseline_steps // 3), learning=cfg.learning)
+    rows = []
+    for gname in cfg.grids:
+        spec = RunSpec("dvf", 0)
+        t0 = time.perf_counter()
+        base = per_node_loop(gname, short, spec)
+        t_base = time.perf_counter() - t0
+        eng = LocalEngine(load_grid(gname), short, [RunSpec(al, t) for al in cfg.algorithms for t in range(p.trials)])
+        t0 = time.perf_counter()
+        eng_cost = eng.run()
+        t_eng = time.perf_counter() - t0
+        k = [i for i, r in enumerate(eng.runs) if r.algorithm == "dvf" and r.trial == 0][0]
+        assert np.array_equal(base, eng_cost[k]), f"baseline and engine differ on grid {gname}"
+        per_base = short.protocol.total_steps / t_base
+        per_eng = short.protocol.total_steps * len(eng.runs) / t_eng
+        rows.append((gname, per_base, per_eng))
+        print(f"grid {gname}: per-node loop {per_base:,.0f} run-ticks/s, engine (1 core, {len(eng.runs)} runs) "
+              f"{per_eng:,.0f} run-ticks/s, ratio {per_eng / per_base:.1f}x (same costs: yes)")
+    base_all = len(rows) / sum(1 / r[1] for r in rows)
+    print(f"this protocol at the per-node loop's speed would take {run_ticks / base_all / 60:.0f} min on one core; "
+          f"the engine took {wall / 60:.1f} min on {a.workers}")
+
+
+if __name__ == "__main__":
+    main()
