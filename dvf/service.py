@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import queue
 import resource
 import signal
@@ -9,6 +10,7 @@ import time
 import uuid
 from collections import Counter
 from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
@@ -114,11 +116,15 @@ class Service:
 
     # ---- sending -----------------------------------------------------------------------------
     def publisher(self, key: str) -> zenoh.Publisher:
-        """A declared publisher; BLOCK congestion control, since a dropped tick message stalls a run."""
+        """A declared publisher; BLOCK congestion control, since a dropped tick message stalls a run.
+
+        Not `express`: letting zenoh's tx thread write costs the caller 8 instead of 37 us a put
+        (bench/pingpong.py and bench/ticks.py measured no loss in round trip or tick rate).
+        """
         pub = self._pubs.get(key)
         if pub is None:
             pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                                 priority=zenoh.Priority.REAL_TIME, express=True)
+                                                 priority=zenoh.Priority.REAL_TIME)
             self._pubs[key] = pub
             self._entities.append(pub)
         return pub
@@ -138,10 +144,30 @@ class Service:
         self._entities.append(self.session.liveliness().declare_token(key))
 
 
+def run_profiled(fn, name: str):
+    """fn(), under cProfile when $DVF_PROFILE names a directory (stats land in DIR/<name>.prof)."""
+    out = os.environ.get("DVF_PROFILE")
+    if not out:
+        return fn()
+    import cProfile
+
+    prof = cProfile.Profile()
+    try:
+        return prof.runcall(fn)
+    finally:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        prof.dump_stats(str(Path(out) / f"{name}.prof"))
+
+
 def cpu_seconds() -> float:
     """User + system CPU seconds of this process so far (all threads, zenoh's included)."""
     ru = resource.getrusage(resource.RUSAGE_SELF)
     return round(ru.ru_utime + ru.ru_stime, 3)
+
+
+def thread_cpu_seconds() -> float:
+    """CPU seconds of the calling thread only (the main loop, without zenoh's threads)."""
+    return round(time.thread_time(), 3)
 
 
 def wait_until(cond, timeout: float, poll: float = 0.005) -> bool:

@@ -20,6 +20,8 @@ class TableLayout:
     offset: np.ndarray  # (N,)
     total: int  # entries per run
     a_max: int
+    valid: np.ndarray  # (N, a_max) bool: the actions each node has
+    action_offset: np.ndarray  # (N, a_max) column of each action, 0 where the node lacks it
 
     @property
     def nbytes_per_run(self) -> int:
@@ -33,7 +35,10 @@ def table_layout(n_states: np.ndarray, n_actions: np.ndarray) -> TableLayout:
     n_actions = np.asarray(n_actions, dtype=np.int64)
     sizes = n_states * n_actions
     offset = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-    return TableLayout(n_states, n_actions, offset, int(sizes.sum()), int(n_actions.max()))
+    a_max = int(n_actions.max())
+    a = np.arange(a_max)
+    valid = a < n_actions[:, None]
+    return TableLayout(n_states, n_actions, offset, int(sizes.sum()), a_max, valid, np.where(valid, a, 0))
 
 
 def new_tables(layout: TableLayout, n_runs: int) -> np.ndarray:
@@ -43,11 +48,8 @@ def new_tables(layout: TableLayout, n_runs: int) -> np.ndarray:
 
 def _row_index(layout: TableLayout, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Flat indices (B, N, A_max) of the Q rows of states s (B, N), and the valid-action mask."""
-    a = np.arange(layout.a_max)
-    valid = a < layout.n_actions[:, None]  # (N, A_max)
     base = layout.offset + s * layout.n_actions  # (B, N)
-    idx = base[..., None] + np.where(valid, a, 0)
-    return idx, valid
+    return base[..., None] + layout.action_offset, layout.valid
 
 
 def q_rows(q: np.ndarray, layout: TableLayout, s: np.ndarray) -> np.ndarray:

@@ -8,7 +8,7 @@ import time
 import numpy as np
 
 from dvf import wire
-from dvf.service import Service, Stop, cpu_seconds, install_signal_handlers
+from dvf.service import Service, Stop, cpu_seconds, install_signal_handlers, run_profiled, thread_cpu_seconds
 from dvf.transport import TransportConfig
 from node_agent.agent import TabularAgents
 from node_agent.qlearning import weighted_sum
@@ -184,7 +184,7 @@ class Node:
             s_prev, a_prev = s_act, a
             self.t = t + 1
         svc.log(self.t, "bye", q_sha256=self.q_sha256(), updates=self.updates, partial_ticks=self.partial_ticks,
-                bad=dict(svc.bad), cpu_s=cpu_seconds())
+                bad=dict(svc.bad), cpu_s=cpu_seconds(), main_thread_cpu_s=thread_cpu_seconds())
         return 0
 
     def _learn(self, t: int, o: wire.Obs, v_own: float, s_prev, a_prev, wr, wv) -> None:
@@ -217,6 +217,6 @@ def main(tc: TransportConfig, rc: RunConfig, name: str) -> int:
     install_signal_handlers()
     try:
         with Service(tc, rc.run_id, "node", name) as svc:
-            return Node(svc, rc, name).run()
+            return run_profiled(Node(svc, rc, name).run, f"node-{name}")
     except Stop:
         return 0

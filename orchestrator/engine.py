@@ -48,7 +48,7 @@ class LocalEngine:
         self.tick = 0
         self.cost = np.zeros((len(runs), p.total_steps))
         self.plant.reset(0)
-        self.s, _ = self.plant.node_states, None
+        self.s = self.plant.node_states
         self.a, _ = self.agents.act(0, self.s)
 
     def step(self) -> np.ndarray:

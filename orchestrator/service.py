@@ -175,6 +175,7 @@ class Orchestrator:
         path = write_summary(self.out, self.rc.experiment, [rec], wall, extra={
             "engine": "zenoh", "run_id": keys.run, "ticks_per_second": round(total / wall, 1) if wall else None,
             "nodes": nodes, "held_ticks": len(held), "bad_messages": bad,
+            "tick_us": self.byes.get("plant/plant", {}).get("tick_us"),
             "cpu_seconds": {**{w: d.get("cpu_s") for w, d in self.byes.items()}, "orchestrator": cpu_seconds()}})
         self.events.write("done", ticks=total, wall_seconds=round(wall, 3), summary=str(path))
         if self.progress:

@@ -11,64 +11,83 @@ from plant.grid import Grid
 
 @dataclass(frozen=True, eq=False)
 class Circuit:
-    """Index arrays for assembling the nodal equations G v = i of a grid, built once."""
+    """Index arrays for the nodal equations G v = i of a grid, built once.
 
-    n_unknown: int  # distributors + cities
+    Only distributor voltages are unknowns: a city hangs on one distributor through one line, so
+    its line and load in series are one conductance to ground, and its voltage follows by the
+    divider rule. That halves the system on the paper's grids at no loss of exactness.
+    """
+
+    n_dist: int  # unknowns of the solve
+    n_unknown: int  # distributors + cities: buses with a computed voltage
     n_bus: int  # all buses, providers last
     r0_ohm: float
     n_levels: int
     provider_volt: np.ndarray  # (P,) V
-    ground_s: np.ndarray  # (n_unknown,) S, city loads to ground
-    diag_lines: np.ndarray  # (n_unknown, max_deg) line index incident to each bus, L = padding
-    offdiag_flat: np.ndarray  # (2 * L_dd,) flat (row, col) positions of -g for unknown-unknown lines
+    diag_lines: np.ndarray  # (N, max_deg) line index incident to each distributor, L = padding
+    offdiag_flat: np.ndarray  # (2 * L_dd,) flat (row, col) positions of -g for distributor-distributor lines
     offdiag_line: np.ndarray  # (2 * L_dd,) the line of each position
-    feed_lines: np.ndarray  # (n_unknown, max_feed) provider line into each bus, L = padding
-    feed_volt: np.ndarray  # (n_unknown, max_feed) provider voltage on that line, 0 for padding
+    feed_lines: np.ndarray  # (N, max_feed) provider line into each distributor, L = padding
+    feed_volt: np.ndarray  # (N, max_feed) provider voltage on that line, 0 for padding
+    city_line: np.ndarray  # (C,) the line of each city
+    city_owner: np.ndarray  # (C,) the distributor of each city
+    city_series_s: np.ndarray  # (C, n_levels) S, line and load in series, per level of the line
+    city_ratio: np.ndarray  # (C, n_levels) V_city / V_distributor, per level of the line
     line_a: np.ndarray  # (L,) bus
     line_b: np.ndarray  # (L,) bus
     level_s: np.ndarray  # (n_levels,) S, conductance of each resistor level, 1 / (r0 * 2**k)
+    city_load_s: np.ndarray  # (C,) S
 
 
 def circuit(grid: Grid) -> Circuit:
     """Precompute the assembly index arrays of a grid."""
-    n_u, n_lines = grid.n_unknown, grid.n_lines
-    ground = np.zeros(n_u)
-    ground[grid.n_dist:] = 1.0 / grid.city_r_load_ohm
-    inc: list[list[int]] = [[] for _ in range(n_u)]
-    feed: list[list[tuple[int, float]]] = [[] for _ in range(n_u)]
+    n, n_u, n_lines = grid.n_dist, grid.n_unknown, grid.n_lines
+    level_s = (1.0 / grid.physics.r0_ohm) * np.exp2(-np.arange(grid.physics.n_levels, dtype=np.float64))
+    load_s = 1.0 / grid.city_r_load_ohm
+    inc: list[list[int]] = [[] for _ in range(n)]
+    feed: list[list[tuple[int, float]]] = [[] for _ in range(n)]
     off_flat, off_line = [], []
+    city_line = np.zeros(grid.n_city, dtype=np.int64)
     for li, (a, b) in enumerate(zip(grid.line_a.tolist(), grid.line_b.tolist(), strict=True)):
         inc[a].append(li)
-        if b < n_u:
+        if b < n:
             inc[b].append(li)
-            off_flat += [a * n_u + b, b * n_u + a]
+            off_flat += [a * n + b, b * n + a]
             off_line += [li, li]
+        elif b < n_u:
+            city_line[b - n] = li
         else:
             feed[a].append((li, float(grid.provider_volt[b - n_u])))
     max_deg = max(len(x) for x in inc)
     max_feed = max(1, max(len(x) for x in feed))
-    diag_lines = np.full((n_u, max_deg), n_lines, dtype=np.int64)
-    feed_lines = np.full((n_u, max_feed), n_lines, dtype=np.int64)
-    feed_volt = np.zeros((n_u, max_feed))
-    for i in range(n_u):
+    diag_lines = np.full((n, max_deg), n_lines, dtype=np.int64)
+    feed_lines = np.full((n, max_feed), n_lines, dtype=np.int64)
+    feed_volt = np.zeros((n, max_feed))
+    for i in range(n):
         diag_lines[i, : len(inc[i])] = inc[i]
         for j, (li, volt) in enumerate(feed[i]):
             feed_lines[i, j], feed_volt[i, j] = li, volt
+    g_l = level_s[None, :]
     return Circuit(
+        n_dist=n,
         n_unknown=n_u,
         n_bus=n_u + grid.n_prov,
         r0_ohm=grid.physics.r0_ohm,
         n_levels=grid.physics.n_levels,
         provider_volt=grid.provider_volt.copy(),
-        ground_s=ground,
         diag_lines=diag_lines,
         offdiag_flat=np.array(off_flat, dtype=np.int64),
         offdiag_line=np.array(off_line, dtype=np.int64),
         feed_lines=feed_lines,
         feed_volt=feed_volt,
+        city_line=city_line,
+        city_owner=grid.city_owner.copy(),
+        city_series_s=g_l * load_s[:, None] / (g_l + load_s[:, None]),
+        city_ratio=g_l / (g_l + load_s[:, None]),
         line_a=grid.line_a.copy(),
         line_b=grid.line_b.copy(),
-        level_s=(1.0 / grid.physics.r0_ohm) * np.exp2(-np.arange(grid.physics.n_levels, dtype=np.float64)),
+        level_s=level_s,
+        city_load_s=load_s,
     )
 
 
@@ -78,19 +97,22 @@ def line_conductance_s(c: Circuit, level: np.ndarray) -> np.ndarray:
 
 
 def assemble(c: Circuit, level: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Nodal conductance matrices (B, n, n) and injected currents (B, n) for levels (B, L).
+    """Nodal conductance matrices (B, N, N) over distributors and injected currents (B, N) for levels (B, L).
 
     Sums run in a fixed order, element by element, so that a batch of one gives bit-for-bit the
     same matrix as the same row of a larger batch (the two engines must agree exactly).
     """
     b_sz, n_lines = level.shape
-    n = c.n_unknown
+    n = c.n_dist
     g_pad = np.zeros((b_sz, n_lines + 1))  # column L is padding
     g = g_pad[:, :n_lines]
     g[...] = c.level_s[level]
-    diag = np.broadcast_to(c.ground_s, (b_sz, n)).copy()
-    for j in range(c.diag_lines.shape[1]):
-        diag += g_pad[:, c.diag_lines[:, j]]
+    g_diag = g_pad.copy()
+    if c.city_line.size:
+        g_diag[:, c.city_line] = c.city_series_s[np.arange(c.city_line.size), level[:, c.city_line]]
+    diag = g_diag[:, c.diag_lines[:, 0]]
+    for j in range(1, c.diag_lines.shape[1]):
+        diag += g_diag[:, c.diag_lines[:, j]]
     rhs = np.zeros((b_sz, n))
     for j in range(c.feed_lines.shape[1]):
         rhs += g_pad[:, c.feed_lines[:, j]] * c.feed_volt[:, j]
@@ -101,19 +123,25 @@ def assemble(c: Circuit, level: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def solve(c: Circuit, level: np.ndarray) -> np.ndarray:
-    """Bus voltages (B, n_bus) in volts for resistor levels (B, L); providers at their fixed voltage."""
+    """Bus voltages (B, n_bus) in volts for resistor levels (B, L): distributors, cities, providers."""
     level = np.atleast_2d(level)
     gm, rhs = assemble(c, level)
-    v_u = np.linalg.solve(gm, rhs[..., None])[..., 0]
-    v_p = np.broadcast_to(c.provider_volt, (level.shape[0], c.provider_volt.size))
-    return np.concatenate([v_u, v_p], axis=1)
+    b_sz = level.shape[0]
+    v = np.empty((b_sz, c.n_bus))
+    v[:, : c.n_dist] = np.linalg.solve(gm, rhs[..., None])[..., 0]
+    if c.city_line.size:
+        ratio = c.city_ratio[np.arange(c.city_line.size), level[:, c.city_line]]
+        v[:, c.n_dist : c.n_unknown] = v[:, c.city_owner] * ratio
+    v[:, c.n_unknown :] = c.provider_volt
+    return v
 
 
 def kcl_residual_a(c: Circuit, level: np.ndarray, v_bus: np.ndarray) -> np.ndarray:
     """(B, n_unknown) net current in amperes leaving each unknown bus; zero at a solution."""
     g = line_conductance_s(c, np.atleast_2d(level))
     i_line = g * (v_bus[:, c.line_a] - v_bus[:, c.line_b])  # a -> b
-    out = v_bus[:, : c.n_unknown] * c.ground_s
+    out = np.zeros((v_bus.shape[0], c.n_unknown))
+    out[:, c.n_dist :] = v_bus[:, c.n_dist : c.n_unknown] * c.city_load_s
     np.add.at(out.T, c.line_a, i_line.T)
     mask = c.line_b < c.n_unknown
     np.add.at(out.T, c.line_b[mask], -i_line.T[mask])

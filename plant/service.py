@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from dvf import wire
-from dvf.service import Service, Stop, cpu_seconds, install_signal_handlers
+from dvf.service import Service, Stop, cpu_seconds, install_signal_handlers, run_profiled, thread_cpu_seconds
 from dvf.transport import TransportConfig
 from node_agent.qlearning import weighted_sum
 from orchestrator.config import RunConfig
@@ -144,6 +144,8 @@ class Plant:
                 self._handle(item, -1, dummy)
         self.sim.reset(0)
         self._publish_obs(0, self.sim.node_states[0], None, None, total == 0, self.sim.v_bus[0], self.sim.level[0])
+        stamps = np.zeros(total + 1)
+        stamps[0] = time.perf_counter()
         for t in range(total):
             reqs: dict[str, wire.Request] = {}
             deadline = time.monotonic() + self.rc.tick_timeout_s
@@ -177,7 +179,12 @@ class Plant:
                 self.sim.reset(t + 1)
                 s_act = self.sim.node_states[0]
             self._publish_obs(t + 1, s_next, s_act, r, t + 1 == total, v_bus, level)
-        svc.log(total, "bye", bad=dict(svc.bad), cpu_s=cpu_seconds())
+            stamps[t + 1] = time.perf_counter()
+        dt_us = np.diff(stamps[: t + 2]) * 1e6 if total else np.zeros(1)
+        tick_us = {"p50": round(float(np.median(dt_us)), 1), "p99": round(float(np.percentile(dt_us, 99)), 1),
+                   "mean": round(float(dt_us.mean()), 1)}
+        svc.log(total, "bye", bad=dict(svc.bad), cpu_s=cpu_seconds(), main_thread_cpu_s=thread_cpu_seconds(),
+                tick_us=tick_us)
         return 0
 
 
@@ -186,6 +193,6 @@ def main(tc: TransportConfig, rc: RunConfig) -> int:
     install_signal_handlers()
     try:
         with Service(tc, rc.run_id, "plant", "plant") as svc:
-            return Plant(svc, rc).run()
+            return run_profiled(Plant(svc, rc).run, "plant")
     except Stop:
         return 0

@@ -1,0 +1,245 @@
+"""Checkpoint files: named numpy arrays plus a JSON meta dict, written atomically and verified by SHA-256."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import os
+import struct
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+# File layout (all integers little-endian):
+#   prefix   MAGIC (8 bytes) | format version (u32) | header length H (u32)
+#   header   H bytes of UTF-8 JSON {"meta": {...}, "arrays": [{"name", "dtype", "shape", "offset", "nbytes"}, ...]}
+#   payload  the arrays' C-order bytes back to back, at the header's offsets (relative to the payload start)
+#   trailer  SHA-256 (32 bytes) of every byte before it
+# The trailer covers the prefix and header too, so a flipped bit anywhere is caught. Every future version must keep
+# MAGIC and the SHA-256 trailer, so the checksum is verified before the version is trusted.
+MAGIC = b"DVFCKPT\x00"
+VERSION = 1
+_PREFIX = struct.Struct("<8sII")
+_DIGEST = 32
+_MIN_SIZE = _PREFIX.size + _DIGEST
+_DTYPE_KINDS = "biufcSU"  # plain numeric, bool and fixed-width string dtypes; object/void/datetime are refused
+
+FIX_CORRUPT = "delete or move it away to start afresh (it is never overwritten automatically)"
+FIX_VERSION = "delete it or resume with the dvf version that wrote it"
+FIX_MISMATCH = "delete it or start with the configuration it was written with"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be written or read; the message is one line naming the file, the cause and the fix."""
+
+
+def _error(path: Path, cause: str, fix: str) -> CheckpointError:
+    """The one-line error about `path`; newlines are escaped so a log line or an exit message stays one line."""
+    msg = f"checkpoint {path}: {cause}; {fix}".replace("\r", "\\r").replace("\n", "\\n")
+    err = CheckpointError(msg)
+    err.path, err.cause, err.fix = path, cause, fix
+    return err
+
+
+def _encode_header(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> tuple[bytes, list[np.ndarray]]:
+    """Header bytes and the C-contiguous arrays to write; refuses what the reader could not rebuild exactly."""
+    if not isinstance(meta, dict):
+        raise _error(path, f"meta is a {type(meta).__name__}, not a dict", "pass a dict of JSON values")
+    entries, data, offset = [], [], 0
+    for name, arr in arrays.items():
+        if not isinstance(name, str) or not name:
+            raise _error(path, f"array name {name!r} is not a non-empty str", "name every array with a str")
+        a = np.asarray(arr)
+        if a.dtype.names is not None or a.dtype.kind not in _DTYPE_KINDS:
+            raise _error(path, f"array {name!r} has dtype {a.dtype} which is not stored",
+                         "convert it to a numeric, bool or fixed-width string dtype")
+        # ascontiguousarray would turn a 0-d array into 1-d; reshape(-1) of a contiguous copy keeps the bytes.
+        flat = np.ascontiguousarray(a.reshape(-1))
+        entries.append({"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "offset": offset,
+                        "nbytes": flat.nbytes})
+        data.append(flat)
+        offset += flat.nbytes
+    try:
+        # allow_nan=False: NaN/Infinity are not JSON, and other readers of the header would choke on them.
+        header = json.dumps({"meta": meta, "arrays": entries}, allow_nan=False, separators=(",", ":")).encode()
+    except (TypeError, ValueError) as e:
+        raise _error(path, f"meta is not JSON-serialisable ({e})", "keep meta to str, int, float, bool, None, "
+                     "lists and dicts with str keys") from None
+    return header, data
+
+
+def _declared_size(buf: bytes) -> int | None:
+    """Best-effort file size the header announces, to tell truncation from other corruption in the message."""
+    try:
+        _, _, hlen = _PREFIX.unpack_from(buf)
+        entries = json.loads(buf[_PREFIX.size:_PREFIX.size + hlen])["arrays"]
+        return _PREFIX.size + hlen + sum(int(e["nbytes"]) for e in entries) + _DIGEST
+    except Exception:  # any garbage in a corrupt header just means "unknown"
+        return None
+
+
+def _parse(path: Path, buf: bytes) -> tuple[dict[str, np.ndarray], dict]:
+    """Arrays and meta of the checkpoint bytes `buf`, after checking magic, checksum, version and layout."""
+    if len(buf) < _MIN_SIZE:
+        raise _error(path, f"truncated: {len(buf)} bytes, shorter than any checkpoint ({_MIN_SIZE})", FIX_CORRUPT)
+    magic, version, hlen = _PREFIX.unpack_from(buf)
+    if magic != MAGIC:
+        raise _error(path, f"not a dvf checkpoint or corrupt (magic {magic!r}, expected {MAGIC!r})", FIX_CORRUPT)
+    if hashlib.sha256(memoryview(buf)[:-_DIGEST]).digest() != buf[-_DIGEST:]:
+        size = _declared_size(buf)
+        if size is not None and size > len(buf):
+            cause = f"truncated: {len(buf)} of {size} bytes"
+        else:
+            cause = f"SHA-256 mismatch, the file is corrupt or truncated ({len(buf)} bytes)"
+        raise _error(path, cause, FIX_CORRUPT)
+    if version != VERSION:
+        raise _error(path, f"format version {version}, this dvf reads version {VERSION}", FIX_VERSION)
+
+    # With a valid checksum the rest can only fail for a buggy writer, but a clear error beats an odd numpy one.
+    def bad(why: str) -> CheckpointError:
+        return _error(path, f"malformed header: {why}", FIX_CORRUPT)
+
+    start, end = _PREFIX.size + hlen, len(buf) - _DIGEST
+    if start > end:
+        raise bad(f"header length {hlen} runs past the payload")
+    try:
+        header = json.loads(buf[_PREFIX.size:start].decode())
+        meta, entries = header["meta"], header["arrays"]
+    except (UnicodeDecodeError, ValueError, KeyError, TypeError) as e:
+        raise bad(f"{type(e).__name__}: {e}") from None
+    if not isinstance(meta, dict) or not isinstance(entries, list):
+        raise bad("meta is not an object or arrays is not a list")
+    arrays: dict[str, np.ndarray] = {}
+    pos = 0
+    for e in entries:
+        try:
+            name, dtype, shape = e["name"], np.dtype(e["dtype"]), tuple(e["shape"])
+            offset, nbytes = e["offset"], e["nbytes"]
+        except (KeyError, TypeError, ValueError) as err:
+            raise bad(f"array entry {e!r}: {type(err).__name__}: {err}") from None
+        if (not isinstance(name, str) or name in arrays or dtype.kind not in _DTYPE_KINDS
+                or not all(isinstance(d, int) and d >= 0 for d in shape)):
+            raise bad(f"array entry {e!r} has a bad or duplicate name, dtype or shape")
+        if offset != pos or nbytes != math.prod(shape) * dtype.itemsize or start + pos + nbytes > end:
+            raise bad(f"array {name!r} does not fill [{offset}, {offset}+{nbytes}) of the payload consistently")
+        count = math.prod(shape)
+        # .copy(): an owned, aligned, writable array instead of a read-only view pinning the whole file buffer.
+        arrays[name] = np.frombuffer(buf, dtype=dtype, count=count, offset=start + pos).reshape(shape).copy()
+        pos += nbytes
+    if start + pos != end:
+        raise bad(f"{end - start - pos} payload bytes belong to no array")
+    return arrays, meta
+
+
+def _check(path: Path, arrays: dict[str, np.ndarray], meta: dict, expect: dict | None,
+           shapes: dict[str, tuple[int, ...]] | None) -> None:
+    """Raise if a field of `expect` differs from meta or an array of `shapes` is missing or shaped otherwise."""
+    diffs = []
+    for key, want in (expect or {}).items():
+        # Compare to the JSON round trip of the expectation, since meta came back through JSON (tuples -> lists).
+        with contextlib.suppress(TypeError, ValueError):
+            want = json.loads(json.dumps(want))
+        if key not in meta:
+            diffs.append(f"field {key!r} is missing in the file, expected {want!r}")
+        elif meta[key] != want:
+            diffs.append(f"field {key!r} is {meta[key]!r} in the file, expected {want!r}")
+    for name, shape in (shapes or {}).items():
+        if name not in arrays:
+            diffs.append(f"array {name!r} is missing in the file, expected shape {tuple(shape)}")
+        elif arrays[name].shape != tuple(shape):
+            diffs.append(f"array {name!r} has shape {arrays[name].shape} in the file, expected {tuple(shape)}")
+    if diffs:
+        raise _error(path, "written for another run: " + ", ".join(diffs), FIX_MISMATCH)
+
+
+def _read(path: Path, expect: dict | None,
+          shapes: dict[str, tuple[int, ...]] | None) -> tuple[dict[str, np.ndarray], dict]:
+    """Load `path`, letting FileNotFoundError through so callers decide what a missing file means."""
+    try:
+        buf = path.read_bytes()
+    except FileNotFoundError:
+        raise
+    except OSError as e:
+        raise _error(path, f"cannot read ({e.strerror or e})", "check that it is a readable file") from None
+    arrays, meta = _parse(path, buf)
+    _check(path, arrays, meta, expect, shapes)
+    return arrays, meta
+
+
+def load(path: Path, expect: dict | None = None, *,
+         shapes: dict[str, tuple[int, ...]] | None = None) -> tuple[dict[str, np.ndarray], dict]:
+    """Arrays and meta of the checkpoint at `path`; CheckpointError if missing, corrupt or differing from `expect`."""
+    path = Path(path)
+    try:
+        return _read(path, expect, shapes)
+    except FileNotFoundError:
+        raise _error(path, "no such file", "check the path, or start without a checkpoint") from None
+
+
+def guard(path: Path, expect: dict, *,
+          shapes: dict[str, tuple[int, ...]] | None = None) -> tuple[dict[str, np.ndarray], dict] | None:
+    """Start-up check: None if `path` is absent, its contents if valid, CheckpointError if corrupt or mismatched."""
+    try:
+        return _read(Path(path), expect, shapes)
+    except FileNotFoundError:
+        return None
+
+
+def _fsync_dir(directory: Path) -> None:
+    """Make a rename in `directory` durable; skipped where directories cannot be opened (Windows)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def save(path: Path, arrays: dict[str, np.ndarray], meta: dict, *, force: bool = False) -> None:
+    """Atomically write `arrays` and `meta` to `path`: either the old file or the complete new one survives a crash.
+
+    The bytes go to a temporary file in the same directory, which is flushed, fsync'ed and renamed over `path`
+    (os.replace), then the directory is fsync'ed. If `path` already exists and does not verify (corrupt, truncated,
+    another format version, or not a checkpoint at all), save refuses with CheckpointError and leaves it untouched,
+    so a damaged checkpoint is never overwritten silently; pass ``force=True`` to overwrite it anyway. A valid
+    existing checkpoint is replaced whatever its meta: checking that it belongs to this run is `guard`'s job at
+    start-up. Any failure (including OSError) raises CheckpointError and removes the temporary file.
+    """
+    path = Path(path)
+    header, data = _encode_header(path, arrays, meta)
+    if not force and (path.exists() or path.is_symlink()):
+        try:
+            _read(path, None, None)
+        except CheckpointError as e:
+            raise _error(path, f"refusing to overwrite it, {e.cause}",
+                         "delete or move it away, or save with force=True") from None
+        except FileNotFoundError:
+            pass  # removed meanwhile: nothing to protect
+    tmp: str | None = None
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        digest = hashlib.sha256()
+        with os.fdopen(fd, "wb") as f:
+            prefix = _PREFIX.pack(MAGIC, VERSION, len(header)) + header
+            for chunk in [prefix, *(a.view(np.uint8) for a in data)]:
+                f.write(chunk)
+                digest.update(chunk)
+            f.write(digest.digest())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        tmp = None
+        _fsync_dir(path.parent)
+    except OSError as e:
+        raise _error(path, f"cannot write ({e.strerror or e})",
+                     "check that the directory exists, is writable and has free space") from e
+    finally:
+        # BaseException too (SIGTERM raised as SystemExit mid-save): never leave a half-written temporary behind.
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
