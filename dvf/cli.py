@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 from dataclasses import asdict
 from pathlib import Path
@@ -204,6 +205,10 @@ def _add_run(p: argparse.ArgumentParser) -> None:
                    help="seconds a tick waits for a missing message before treating its sender as holding (default 5)")
     p.add_argument("--start-timeout", dest="start_timeout", type=float, default=60.0,
                    help="seconds the orchestrator waits for every process to be ready (default 60)")
+    p.add_argument("--checkpoint-dir", dest="checkpoint_dir",
+                   help="checkpoint directory; a node restores its table from it on start (dvf up: OUT/checkpoints)")
+    p.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=0,
+                   help="ticks between checkpoints; 0 = only when the process stops (default 0)")
 
 
 def _add_transport(p: argparse.ArgumentParser, mode: str = "peer") -> None:
@@ -240,7 +245,10 @@ def _run_config(args: argparse.Namespace):
         Keys(run_id)
     except WireError as e:
         raise UserError(f"--run-id: {e}") from None
-    return RunConfig(args.grid, args.algorithm, args.trial, cfg, run_id, args.tick_timeout, args.start_timeout)
+    if args.checkpoint_every < 0:
+        raise UserError("--checkpoint-every must be >= 0")
+    return RunConfig(args.grid, args.algorithm, args.trial, cfg, run_id, args.tick_timeout, args.start_timeout,
+                     args.checkpoint_dir, args.checkpoint_every)
 
 
 def _transport(args: argparse.Namespace):
@@ -257,7 +265,8 @@ def _common_argv(args: argparse.Namespace) -> list[str]:
     for flag, val in (("--config", args.config), ("--seed", args.seed), ("--learn-steps", args.learn_steps),
                       ("--eval-steps", args.eval_steps), ("--episode-steps", args.episode_steps),
                       ("--run-id", args.run_id), ("--tick-timeout", args.tick_timeout),
-                      ("--start-timeout", args.start_timeout)):
+                      ("--start-timeout", args.start_timeout), ("--checkpoint-dir", args.checkpoint_dir),
+                      ("--checkpoint-every", args.checkpoint_every or None)):
         if val is not None:
             out += [flag, str(val)]
     for s in args.set or []:
@@ -295,6 +304,11 @@ def cmd_up(args: argparse.Namespace) -> int:
 
     rc = _run_config(args)
     args.run_id = rc.run_id
+    if args.checkpoint_dir is None:
+        # A fresh run: checkpoints of an earlier run in the same directory must not leak into it.
+        ckpt = Path(args.out) / "checkpoints"
+        shutil.rmtree(ckpt, ignore_errors=True)
+        args.checkpoint_dir = str(ckpt)
     code = up(rc.grid, _common_argv(args), Path(args.out))
     if code == 0:
         summary = json.loads((Path(args.out) / "summary.json").read_text())
@@ -392,6 +406,8 @@ def _runtime_errors() -> tuple[type[Exception], ...]:
     out: list[type[Exception]] = []
     if "dvf.transport" in sys.modules:
         out.append(sys.modules["dvf.transport"].TransportError)
+    if "dvf.checkpoint" in sys.modules:
+        out.append(sys.modules["dvf.checkpoint"].CheckpointError)
     if "orchestrator.service" in sys.modules:
         out.append(sys.modules["orchestrator.service"].OrchestratorError)
     return tuple(out)

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import hashlib
 import time
+from pathlib import Path
 
 import numpy as np
 
-from dvf import wire
+from dvf import checkpoint, wire
 from dvf.service import Service, Stop, cpu_seconds, install_signal_handlers, run_profiled, thread_cpu_seconds
 from dvf.transport import TransportConfig
 from node_agent.agent import TabularAgents
@@ -22,7 +23,13 @@ AHEAD_TICKS = 2  # buffer neighbour messages at most this far ahead; further one
 
 
 class Node:
-    """A distributor's tick loop: obs(t) -> act and publish -> neighbours' values -> learn t-1."""
+    """A distributor's tick loop: obs(t) -> act and publish -> neighbours' values -> learn t-1.
+
+    Membership: a neighbour takes part from the first tick it is heard at and until its last
+    liveliness token goes; each update averages over the neighbours that reported for that tick,
+    so F follows the live neighbours (SPEC section 5). A node started late, or restarted, joins at
+    whatever tick the plant is at, with the table of its checkpoint if it has one.
+    """
 
     def __init__(self, svc: Service, rc: RunConfig, name: str) -> None:
         self.svc, self.rc, self.name = svc, rc, name
@@ -40,20 +47,51 @@ class Node:
         self.need_r, self.need_v = needs_neighbours(rc.algorithm)
         self.n_states = int(g.n_states[i])
         self.alive: dict[str, set[str]] = {}
+        self.member_from: dict[str, int] = {}  # neighbour -> first tick it takes part in
         self.obs: dict[int, wire.Obs] = {}
         self.nb: dict[int, dict[str, wire.Neighbour]] = {}
         self.grw: dict[int, float] = {}
         self.started = False
         self.stopped = False
-        self.t = 0
+        self.t: int | None = None  # the tick being processed; None until the first observation
         self.updates = 0
         self.partial_ticks = 0
+        self.ckpt = Path(rc.checkpoint_dir) / f"node-{name}.ckpt" if rc.checkpoint_dir else None
+        self.restored_tick: int | None = None
+        if self.ckpt is not None:
+            got = checkpoint.guard(self.ckpt, self._ckpt_meta(), shapes={"q": self.agents.q.shape})
+            if got is not None:
+                self.agents.q[...] = got[0]["q"]
+                self.restored_tick = int(got[1]["tick"])
+                self.updates = int(got[1].get("updates", 0))
+
+    def _ckpt_meta(self) -> dict:
+        return {"role": "node", "id": self.name, "digest": self.rc.digest()}
+
+    def save_checkpoint(self) -> None:
+        """Write the table atomically (no-op without a checkpoint directory)."""
+        if self.ckpt is not None:
+            self.ckpt.parent.mkdir(parents=True, exist_ok=True)
+            checkpoint.save(self.ckpt, {"q": self.agents.q},
+                            {**self._ckpt_meta(), "tick": -1 if self.t is None else self.t, "updates": self.updates})
 
     def q_sha256(self) -> str:
         """Digest of this node's table (float32 bytes, state-major)."""
         return hashlib.sha256(self.agents.q.tobytes()).hexdigest()
 
     # ---- inbox ---------------------------------------------------------------------------------
+    def _in_window(self, tick: int) -> bool:
+        """Whether a tick is one to keep now; counts stale and future ones as bad."""
+        if self.t is None:
+            return True
+        if tick < self.t:
+            self.svc.bad["stale"] += 1
+            return False
+        if tick > self.t + AHEAD_TICKS:
+            self.svc.bad["future"] += 1
+            return False
+        return True
+
     def _handle(self, item) -> None:
         svc, t = self.svc, self.t
         if item.tag == "alive":
@@ -63,6 +101,9 @@ class Node:
                 return
             live = self.alive.setdefault(f"{role}/{ident}", set())
             (live.discard if item.delete else live.add)(inst)
+            if role == "node" and not live and ident in self.member_from:
+                del self.member_from[ident]
+                svc.log(t or 0, "neighbour-left", neighbour=ident)
             return
         if item.tag == "ctl":
             m = svc.decode(item, wire.Control)
@@ -76,13 +117,9 @@ class Node:
                 return
             if m.sender != "plant":
                 svc.bad["spoof"] += 1
-            elif m.tick < t:
-                svc.bad["stale"] += 1
-            elif m.tick > t + AHEAD_TICKS:
-                svc.bad["future"] += 1
             elif not all(0 <= x < self.n_states for x in (m.state, m.state if m.act_state is None else m.act_state)):
                 svc.bad["bad-state"] += 1
-            else:
+            elif self._in_window(m.tick):
                 self.obs[m.tick] = m
             return
         if item.tag == "reward":
@@ -91,10 +128,8 @@ class Node:
                 return
             if m.sender != "plant":
                 svc.bad["spoof"] += 1
-            elif t <= m.tick <= t + AHEAD_TICKS:
+            elif self._in_window(m.tick):
                 self.grw[m.tick] = m.reward
-            else:
-                svc.bad["stale" if m.tick < t else "future"] += 1
             return
         if item.tag == "nb":
             m = svc.decode(item, wire.Neighbour)
@@ -103,13 +138,17 @@ class Node:
             key_node = item.key.rsplit("/", 1)[-1]
             if m.sender != key_node:
                 svc.bad["spoof"] += 1
-            elif m.sender not in self.neighbours:
+                return
+            if m.sender not in self.neighbours:
                 svc.bad["unknown-sender"] += 1
-            elif m.tick < t and not 0 < m.tick <= self.p.learn_steps:
-                pass  # arrived after it could matter, but no update ever needed it (tick 0, evaluation)
-            elif not t <= m.tick <= t + AHEAD_TICKS:
-                svc.bad["stale" if m.tick < t else "future"] += 1
-            else:
+                return
+            if m.sender not in self.member_from and self.alive.get(f"node/{m.sender}"):
+                self.member_from[m.sender] = m.tick
+                if self.t is not None and m.tick > 0:
+                    svc.log(self.t, "neighbour-joined", neighbour=m.sender, tick=m.tick)
+            if t is not None and m.tick < t and not 0 < m.tick <= self.p.learn_steps:
+                return  # late, but no update ever needed it (tick 0, evaluation)
+            if self._in_window(m.tick):
                 self.nb.setdefault(m.tick, {})[m.sender] = m
 
     def _wait(self, ready, timeout: float | None) -> bool:
@@ -126,9 +165,19 @@ class Node:
                 self._handle(item)
         return True
 
+    def _expected(self, t: int) -> list[str]:
+        """Neighbours whose terms tick t waits for: live members that joined by then."""
+        return [j for j in self.neighbours if j in self.member_from and self.member_from[j] <= t]
+
     # ---- the run -------------------------------------------------------------------------------
     def run(self) -> int:
         """Announce, wait for peers, then follow the plant tick by tick; returns an exit code."""
+        try:
+            return self._run()
+        finally:
+            self.save_checkpoint()  # also on SIGTERM/SIGINT: nothing learned is lost
+
+    def _run(self) -> int:
         svc, keys = self.svc, self.keys
         svc.subscribe(keys.obs(self.name), "obs")
         if self.need_r or self.need_v:
@@ -141,6 +190,8 @@ class Node:
         svc.publisher(keys.req(self.name))
         svc.publisher(keys.nb(self.name))
         svc.announce()
+        if self.restored_tick is not None:
+            svc.log(0, "restore", tick=self.restored_tick, updates=self.updates, q_sha256=self.q_sha256())
         # Ready once the plant and every neighbour are seen (their subscriptions are then known here).
         needed = ["plant/plant", *(f"node/{j}" for j in self.neighbours)]
         last = 0.0
@@ -153,11 +204,20 @@ class Node:
             item = svc.get(0.05)
             if item is not None:
                 self._handle(item)
-        wr, wv = weight_rows(self.rc.algorithm, self.i, self.grid.neighbours[self.i], self.n)
+        # Neighbours present at the start take part from tick 0.
+        for j in self.neighbours:
+            if self.alive.get(f"node/{j}"):
+                self.member_from.setdefault(j, 0)
+        if not self._wait(lambda: bool(self.obs), None):
+            return 0
+        self.t = max(self.obs)  # a late joiner starts at the plant's newest tick
+        if self.t > 0:
+            svc.log(self.t, "joined", tick=self.t)
         s_prev = a_prev = None
+        every = self.rc.checkpoint_every
         while True:
             t = self.t
-            need_grw = self.rc.algorithm == "global" and t > 0
+            need_grw = self.rc.algorithm == "global" and s_prev is not None and t - 1 < self.p.learn_steps
             if not self._wait(lambda t=t, g=need_grw: t in self.obs and (not g or t in self.grw), None):
                 break
             o = self.obs.pop(t)
@@ -174,8 +234,8 @@ class Node:
                                                           requests=tuple(int(x) for x in req)))
             svc.put(keys.nb(self.name), wire.Neighbour(keys.run, t, self.name, value=float(v[0, 0]),
                                                        reward=o.reward))
-            if t > 0 and t - 1 < self.p.learn_steps:
-                self._learn(t, o, float(v[0, 0]), s_prev, a_prev, wr, wv)
+            if s_prev is not None and t - 1 < self.p.learn_steps and o.reward is not None:
+                self._learn(t, o, float(v[0, 0]), s_prev, a_prev)
             self.obs = {k: m for k, m in self.obs.items() if k > t}
             self.nb = {k: m for k, m in self.nb.items() if k > t}
             self.grw = {k: m for k, m in self.grw.items() if k > t}
@@ -183,23 +243,27 @@ class Node:
                 break
             s_prev, a_prev = s_act, a
             self.t = t + 1
+            if every and self.t % every == 0:
+                self.save_checkpoint()
         svc.log(self.t, "bye", q_sha256=self.q_sha256(), updates=self.updates, partial_ticks=self.partial_ticks,
                 bad=dict(svc.bad), cpu_s=cpu_seconds(), main_thread_cpu_s=thread_cpu_seconds())
         return 0
 
-    def _learn(self, t: int, o: wire.Obs, v_own: float, s_prev, a_prev, wr, wv) -> None:
+    def _learn(self, t: int, o: wire.Obs, v_own: float, s_prev, a_prev) -> None:
         """Update Q[x_{t-1}, a_{t-1}] once the neighbour terms of tick t are here (or time out)."""
         if self.need_r or self.need_v:
-            complete = self._wait(lambda: len(self.nb.get(t, {})) == len(self.neighbours), self.rc.tick_timeout_s)
+            complete = self._wait(lambda: all(j in self.nb.get(t, {}) for j in self._expected(t)),
+                                  self.rc.tick_timeout_s)
             if not complete:
-                # Missing neighbours are treated as absent: F over the ones that reported.
                 self.partial_ticks += 1
-                got = list(self.nb.get(t, {}))
-                wr, wv = weight_rows(self.rc.algorithm, self.i, [self.grid.node_index(j) for j in got], self.n)
+                self.svc.log(t, "timeout", missing=[j for j in self._expected(t) if j not in self.nb.get(t, {})])
+        got = self.nb.get(t, {})
+        # F over the neighbours that reported for this tick (all of them in a clean run).
+        wr, wv = weight_rows(self.rc.algorithm, self.i, [self.grid.node_index(j) for j in got], self.n)
         r_vec = np.zeros((1, self.n))
         v_vec = np.zeros((1, self.n))
         r_vec[0, self.i], v_vec[0, self.i] = o.reward, v_own
-        for j, m in self.nb.get(t, {}).items():
+        for j, m in got.items():
             k = self.grid.node_index(j)
             r_vec[0, k] = m.reward if m.reward is not None else 0.0
             v_vec[0, k] = m.value

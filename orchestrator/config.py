@@ -70,6 +70,8 @@ class RunConfig:
     run_id: str  # key prefix dvf/<run_id>/...
     tick_timeout_s: float = 5.0  # s a tick waits for a missing message before treating its sender as holding
     start_timeout_s: float = 60.0  # s the orchestrator waits for every process to be ready
+    checkpoint_dir: str | None = None  # where processes keep their checkpoints (None: no checkpoints)
+    checkpoint_every: int = 0  # ticks between checkpoints (0: only when the process stops)
 
     def digest(self) -> str:
         """Hash of everything that must agree between the processes of a run (grid file included)."""

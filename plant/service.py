@@ -38,6 +38,9 @@ class Plant:
         self.view_bounds = [*vw.starts.tolist(), int(vw.owner.size)]
         self.granted = 0
         self.expected: set[str] = set(self.names)
+        # Nodes this tick waits for: the expected ones alive when its observations went out (a
+        # node seen later missed them, so it joins at the next tick).
+        self.tick_expected: set[str] = set()
         self.alive: dict[str, set[str]] = {}  # node -> live instances
         self.started = False
         self.stopped = False
@@ -64,6 +67,8 @@ class Plant:
             if role == "node":
                 live = self.alive.setdefault(ident, set())
                 (live.discard if item.delete else live.add)(inst)
+                if not live:
+                    self.tick_expected.discard(ident)  # gone: its lines hold from now on
             return
         if item.tag == "ctl":
             m = self.svc.decode(item, wire.Control)
@@ -92,6 +97,8 @@ class Plant:
                 self.svc.bad["stale" if m.tick < t else "future"] += 1
             elif m.lines != self.node_lines[self.names.index(m.sender)]:
                 self.svc.bad["wrong-lines"] += 1
+            elif m.sender in reqs:
+                self.svc.bad["duplicate"] += 1
             else:
                 reqs[m.sender] = m
 
@@ -100,6 +107,7 @@ class Plant:
                      final: bool, v_bus: np.ndarray, level: np.ndarray) -> None:
         vw = self.sim.views
         run = self.keys.run
+        self.tick_expected = {n for n in self.expected if self.alive.get(n)}
         if r is not None and self.rc.algorithm == "global":
             g = float(weighted_sum(self.ones, r)[0, 0])
             self.svc.put(self.keys.reward, wire.GlobalReward(run, tick, "plant", reward=g))
@@ -150,7 +158,7 @@ class Plant:
             reqs: dict[str, wire.Request] = {}
             deadline = time.monotonic() + self.rc.tick_timeout_s
             while not self.stopped:
-                if self.granted > t and all(n in reqs for n in self.expected):
+                if self.granted > t and all(n in reqs for n in self.tick_expected):
                     break
                 if self._costs and (self.granted <= t or time.monotonic() - self._last_flush > COST_FLUSH_S):
                     self._flush_costs()  # never sit on costs the orchestrator needs to grant more
