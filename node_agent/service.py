@@ -119,7 +119,12 @@ class Node:
                 svc.bad["spoof"] += 1
             elif not all(0 <= x < self.n_states for x in (m.state, m.state if m.act_state is None else m.act_state)):
                 svc.bad["bad-state"] += 1
-            elif self._in_window(m.tick):
+            elif m.tick > self.p.total_steps:
+                svc.bad["future"] += 1
+            elif t is not None and m.tick < t:
+                svc.bad["stale"] += 1
+            else:
+                # Any newer tick is kept: a node that fell behind (or just joined) catches up to it.
                 self.obs[m.tick] = m
             return
         if item.tag == "reward":
@@ -145,7 +150,7 @@ class Node:
             if m.sender not in self.member_from and self.alive.get(f"node/{m.sender}"):
                 self.member_from[m.sender] = m.tick
                 if self.t is not None and m.tick > 0:
-                    svc.log(self.t, "neighbour-joined", neighbour=m.sender, tick=m.tick)
+                    svc.log(self.t, "neighbour-joined", neighbour=m.sender, first_tick=m.tick)
             if t is not None and m.tick < t and not 0 < m.tick <= self.p.learn_steps:
                 return  # late, but no update ever needed it (tick 0, evaluation)
             if self._in_window(m.tick):
@@ -190,17 +195,23 @@ class Node:
         svc.publisher(keys.req(self.name))
         svc.publisher(keys.nb(self.name))
         svc.announce()
-        if self.restored_tick is not None:
-            svc.log(0, "restore", tick=self.restored_tick, updates=self.updates, q_sha256=self.q_sha256())
-        # Ready once the plant and every neighbour are seen (their subscriptions are then known here).
-        needed = ["plant/plant", *(f"node/{j}" for j in self.neighbours)]
+        # Ready once the orchestrator, the plant and every neighbour are seen: their subscriptions,
+        # declared before their tokens, are then known here, so nothing published from now is lost.
+        needed = ["orchestrator/orchestrator", "plant/plant", *(f"node/{j}" for j in self.neighbours)]
         last = 0.0
-        while not (self.started or self.obs):
+        said_ready = False
+        while True:
             if self.stopped:
                 return 0
-            if all(self.alive.get(k) for k in needed) and time.monotonic() - last > HELLO_EVERY_S:
-                svc.log(0, "ready", digest=self.rc.digest(), instance=svc.instance)
-                last = time.monotonic()
+            if all(self.alive.get(k) for k in needed):
+                if not said_ready and self.restored_tick is not None:
+                    svc.log(0, "restore", checkpoint_tick=self.restored_tick, updates=self.updates,
+                            q_sha256=self.q_sha256())
+                if not said_ready or time.monotonic() - last > HELLO_EVERY_S:
+                    svc.log(0, "ready", digest=self.rc.digest(), instance=svc.instance)
+                    said_ready, last = True, time.monotonic()
+                if self.started or self.obs:
+                    break
             item = svc.get(0.05)
             if item is not None:
                 self._handle(item)
@@ -212,13 +223,20 @@ class Node:
             return 0
         self.t = max(self.obs)  # a late joiner starts at the plant's newest tick
         if self.t > 0:
-            svc.log(self.t, "joined", tick=self.t)
+            svc.log(self.t, "joined")
         s_prev = a_prev = None
         every = self.rc.checkpoint_every
         while True:
-            t = self.t
+            if not self._wait(lambda t=self.t: any(k >= t for k in self.obs), None):
+                break
+            t = max(self.obs)
+            if t > self.t:
+                # The plant went on without us (we lagged or held): no transition spans the gap.
+                svc.log(t, "skipped", ticks=t - self.t)
+                s_prev = a_prev = None
+                self.t = t
             need_grw = self.rc.algorithm == "global" and s_prev is not None and t - 1 < self.p.learn_steps
-            if not self._wait(lambda t=t, g=need_grw: t in self.obs and (not g or t in self.grw), None):
+            if need_grw and not self._wait(lambda t=t: t in self.grw, None):
                 break
             o = self.obs.pop(t)
             s = np.array([[o.state]])

@@ -87,11 +87,12 @@ class Orchestrator:
                 if who not in self.ready:
                     ev.write("ready", who=who, instance=m.data.get("instance"))
                 self.ready[who] = str(m.data.get("instance"))
-            elif m.event == "bye":
-                self.byes[who] = m.data
-                ev.write("bye", who=who, tick=m.tick, **m.data)
             else:
-                ev.write(m.event, who=who, tick=m.tick, **m.data)
+                if m.event == "bye":
+                    self.byes[who] = m.data
+                # A sender's data never overrides the record's own fields.
+                ev.write(m.event, who=who, tick=m.tick,
+                         **{k: v for k, v in m.data.items() if k not in ("time", "event", "who", "tick")})
             return
         if item.tag == "cost":
             m = svc.decode(item, wire.Cost)

@@ -1,0 +1,183 @@
+"""Faults: nodes killed and rejoined, checkpoints restored, a flood of bad messages changing nothing."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+
+from dvf import checkpoint, wire
+from dvf.service import Service, wait_until
+from dvf.transport import TransportConfig
+from orchestrator.config import ExperimentConfig, ProtocolConfig
+from orchestrator.experiment import cost_sha256
+from tests.test_distributed import ROOT, _alive, engine_run
+
+DVF = [sys.executable, "-m", "dvf.cli"]
+
+
+def events(out: Path) -> list[dict]:
+    p = out / "events.jsonl"
+    if not p.exists():
+        return []
+    return [json.loads(x) for x in p.read_text().splitlines() if x.strip()]
+
+
+def last_tick(out: Path) -> int:
+    ticks = [e["tick"] for e in events(out) if e["event"] == "cost"]
+    return max(ticks) if ticks else -1
+
+
+def start_up(out: Path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen([*DVF, "up", *args, "--out", str(out)], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+
+
+def pid_of(out: Path, ident: str) -> dict:
+    return next(r for r in json.loads((out / "pids.json").read_text()) if r["id"] == ident)
+
+
+def q_sha_of_checkpoint(path: Path) -> str:
+    arrays, _meta = checkpoint.load(path)
+    return hashlib.sha256(arrays["q"].tobytes()).hexdigest()
+
+
+@pytest.mark.timeout(240)
+def test_kill_9_and_rejoin_a_node(tmp_path):
+    up = start_up(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "12000", "--eval-steps", "0",
+                  "--checkpoint-every", "300")
+    restarted = None
+    try:
+        assert wait_until(lambda: last_tick(tmp_path) > 900, 90), "run did not get going"
+        victim = pid_of(tmp_path, "D1")
+        t_kill = time.time()
+        os.kill(victim["pid"], signal.SIGKILL)
+        assert wait_until(lambda: any(e["event"] == "leave" and e.get("id") == "D1" for e in events(tmp_path)), 10)
+        leave = next(e for e in events(tmp_path) if e["event"] == "leave" and e.get("id") == "D1")
+        detect_s = leave["time"] - t_kill
+        assert detect_s < 1.0, detect_s
+        # The others go on ticking while D1 is gone, its lines held.
+        t_gone = last_tick(tmp_path)
+        assert wait_until(lambda: last_tick(tmp_path) > t_gone + 200, 30), "the grid stalled without D1"
+        ckpt = tmp_path / "checkpoints" / "node-D1.ckpt"
+        assert ckpt.exists()
+        sha_before = q_sha_of_checkpoint(ckpt)
+        restarted = subprocess.Popen(victim["argv"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        assert wait_until(lambda: any(e["event"] == "restore" and e["who"] == "node/D1" for e in events(tmp_path)), 30)
+        restore = next(e for e in events(tmp_path) if e["event"] == "restore" and e["who"] == "node/D1")
+        assert restore["q_sha256"] == sha_before  # the table after restore is the last checkpoint
+        assert wait_until(lambda: any(e["event"] == "joined" and e["who"] == "node/D1" for e in events(tmp_path)), 30)
+        assert up.wait(timeout=150) == 0
+        restarted.wait(timeout=30)
+        summary = json.loads((tmp_path / "summary.json").read_text())
+        held = [e for e in events(tmp_path) if e["event"] == "cost" and "D1" in e.get("held", [])]
+        assert 0 < len(held) < 12000
+        assert summary["nodes"]["D1"]["updates"] > 0
+        print(f"loss detected in {detect_s * 1000:.1f} ms; {len(held)} ticks held while D1 was away")
+    finally:
+        for p in (up, restarted):
+            if p is not None and p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL) if p is up else p.kill()
+
+
+@pytest.mark.timeout(240)
+def test_sigterm_saves_the_table_and_a_restart_restores_it(tmp_path):
+    up = start_up(tmp_path, "--grid", "B", "--algorithm", "dreward", "--learn-steps", "8000", "--eval-steps", "0")
+    restarted = None
+    try:
+        assert wait_until(lambda: last_tick(tmp_path) > 600, 90)
+        victim = pid_of(tmp_path, "D2")
+        os.kill(victim["pid"], signal.SIGTERM)
+        assert wait_until(lambda: not _alive(victim["pid"]), 15)
+        ckpt = tmp_path / "checkpoints" / "node-D2.ckpt"
+        _arrays, meta = checkpoint.load(ckpt)
+        assert meta["tick"] > 600 and meta["id"] == "D2"
+        sha = q_sha_of_checkpoint(ckpt)
+        restarted = subprocess.Popen(victim["argv"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        assert wait_until(lambda: any(e["event"] == "restore" and e["who"] == "node/D2" for e in events(tmp_path)), 30)
+        restore = next(e for e in events(tmp_path) if e["event"] == "restore" and e["who"] == "node/D2")
+        assert restore["q_sha256"] == sha and restore["checkpoint_tick"] == meta["tick"]
+        assert up.wait(timeout=150) == 0
+    finally:
+        for p in (up, restarted):
+            if p is not None and p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL) if p is up else p.kill()
+
+
+@pytest.mark.timeout(120)
+def test_corrupt_checkpoint_is_refused_and_kept(tmp_path):
+    ckpt = tmp_path / "node-D0.ckpt"
+    ckpt.write_bytes(b"not a checkpoint at all")
+    p = subprocess.run([*DVF, "node", "--id", "D0", "--grid", "B", "--checkpoint-dir", str(tmp_path)],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert p.returncode == 2
+    assert len(p.stderr.strip().splitlines()) == 1 and str(ckpt) in p.stderr
+    assert ckpt.read_bytes() == b"not a checkpoint at all"
+
+
+def flood(endpoint: str, run: str, stop: threading.Event, sent: list) -> None:
+    """Publish malformed and misdirected messages on every key of a run until told to stop."""
+    keys = wire.Keys(run)
+    good_nb = wire.encode(wire.Neighbour(run, 5, "D1", value=-3.0, reward=-1.0))
+    bad = [
+        b"\x00\xff garbage",
+        msgpack.packb({"v": 99, "k": "nb"}),
+        msgpack.packb([1, 2, 3]),
+        msgpack.packb({"v": 1, "k": "nb", "run": run, "tick": 3, "from": "D1"}),  # fields missing
+        msgpack.packb({"v": 1, "k": "req", "run": run, "tick": "x", "from": "D0", "lines": [0], "requests": [1]}),
+        wire.encode(wire.Neighbour("another-run", 5, "D1", value=-1.0, reward=None)),
+        good_nb.replace(b"D1", b"D7"),  # an unknown sender
+        wire.encode(wire.Request(run, 2, "D0", lines=(0, 1, 2), requests=(1, 1, 1))),  # stale by then
+        wire.encode(wire.Request(run, 10**9, "D0", lines=(0, 1, 2), requests=(1, 1, 1))),  # far future
+        wire.encode(wire.Obs(run, 10**9, "plant", state=1, act_state=None, reward=0.0, final=False, v_own_volt=1.0,
+                             lines=())),
+    ]
+    targets = [keys.obs("D1"), keys.nb("D1"), keys.nb("D2"), keys.req("D0"), keys.req("D1"), keys.ctl, keys.cost,
+               keys.reward, keys.log("node", "D3")]
+    with Service(TransportConfig(connect=(endpoint,)), run, "flooder", "flooder") as svc:
+        k = 0
+        while not stop.is_set():
+            key = targets[k % len(targets)]
+            svc.publisher(key).put(bad[k % len(bad)])
+            # D2 posing on D1's keys: right key, wrong sender
+            svc.publisher(keys.nb("D1")).put(wire.encode(wire.Neighbour(run, 5, "D2", value=0.0, reward=0.0)))
+            k += 1
+            sent[0] = k
+            time.sleep(0.002)
+
+
+@pytest.mark.timeout(240)
+def test_a_flood_of_bad_messages_changes_nothing(tmp_path):
+    cfg = ExperimentConfig(protocol=ProtocolConfig(learn_steps=3000, eval_steps=500))
+    up = start_up(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "3000", "--eval-steps", "500")
+    stop, sent = threading.Event(), [0]
+    th = None
+    try:
+        assert wait_until(lambda: (tmp_path / "pids.json").exists() and last_tick(tmp_path) >= 0, 60)
+        orch = pid_of(tmp_path, "orchestrator")
+        endpoint = orch["argv"][orch["argv"].index("--listen") + 1]
+        run = orch["argv"][orch["argv"].index("--run-id") + 1]
+        th = threading.Thread(target=flood, args=(endpoint, run, stop, sent), daemon=True)
+        th.start()
+        assert up.wait(timeout=200) == 0
+    finally:
+        stop.set()
+        if th is not None:
+            th.join(timeout=10)
+        if up.poll() is None:
+            os.killpg(up.pid, signal.SIGKILL)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    cost, _ = engine_run("B", "dvf", cfg)
+    assert summary["runs"][0]["cost_series_sha256"] == cost_sha256(cost)
+    assert sent[0] > 50
+    dropped = sum(sum(v.values()) for v in summary["bad_messages"].values())
+    assert dropped > 50, summary["bad_messages"]
