@@ -23,6 +23,8 @@ def _coerce(where: str, value: Any, tp: Any) -> Any:
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
         (item,) = {a for a in typing.get_args(tp) if a is not Ellipsis}
+        if dataclasses.is_dataclass(item):
+            return tuple(from_dict(item, v, f"{where}[{k}]") for k, v in enumerate(value))
         return tuple(_coerce(where, v, item) for v in value)
     if tp is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)

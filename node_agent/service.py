@@ -15,7 +15,7 @@ from node_agent.agent import TabularAgents
 from node_agent.qlearning import weighted_sum
 from node_agent.weights import needs_neighbours, weight_rows
 from orchestrator.config import RunConfig
-from plant import spaces
+from plant import spaces, topology
 from plant.grid import load_grid
 
 HELLO_EVERY_S = 0.5
@@ -46,6 +46,7 @@ class Node:
                                     rc.experiment.learning, self.p.learn_steps)
         self.need_r, self.need_v = needs_neighbours(rc.algorithm)
         self.n_states = int(g.n_states[i])
+        self.outages = topology.for_grid(g, rc.experiment.outages)
         self.alive: dict[str, set[str]] = {}
         self.member_from: dict[str, int] = {}  # neighbour -> first tick it takes part in
         self.obs: dict[int, wire.Obs] = {}
@@ -170,9 +171,17 @@ class Node:
                 self._handle(item)
         return True
 
+    def _linked(self, tick: int) -> set[str]:
+        """Neighbours joined to this node by a line in service at `tick` (scheduled outages)."""
+        if not self.outages:
+            return set(self.neighbours)
+        row = topology.adjacency(self.grid, topology.in_service(self.grid, self.outages, tick))[self.i]
+        return {self.grid.distributors[j] for j in np.flatnonzero(row)}
+
     def _expected(self, t: int) -> list[str]:
-        """Neighbours whose terms tick t waits for: live members that joined by then."""
-        return [j for j in self.neighbours if j in self.member_from and self.member_from[j] <= t]
+        """Neighbours whose terms for the update at tick t are awaited: linked, live, joined by then."""
+        linked = self._linked(t - 1)
+        return [j for j in self.neighbours if j in linked and j in self.member_from and self.member_from[j] <= t]
 
     # ---- the run -------------------------------------------------------------------------------
     def run(self) -> int:
@@ -275,8 +284,9 @@ class Node:
             if not complete:
                 self.partial_ticks += 1
                 self.svc.log(t, "timeout", missing=[j for j in self._expected(t) if j not in self.nb.get(t, {})])
-        got = self.nb.get(t, {})
-        # F over the neighbours that reported for this tick (all of them in a clean run).
+        linked = self._linked(t - 1)
+        got = {j: m for j, m in self.nb.get(t, {}).items() if j in linked}
+        # F over the linked neighbours that reported for this tick (all of them in a clean run).
         wr, wv = weight_rows(self.rc.algorithm, self.i, [self.grid.node_index(j) for j in got], self.n)
         r_vec = np.zeros((1, self.n))
         v_vec = np.zeros((1, self.n))

@@ -9,6 +9,7 @@ from dvf import config as cfgio
 from node_agent.config import LearningConfig
 from node_agent.weights import ALGORITHMS
 from plant.grid import CONFIG_DIR
+from plant.topology import LineOutage
 
 PAPER = CONFIG_DIR / "experiments" / "paper.toml"
 
@@ -37,6 +38,7 @@ class ExperimentConfig:
     learning: LearningConfig = field(default_factory=LearningConfig)
     grids: tuple[str, ...] = ("A", "B", "C", "D")
     algorithms: tuple[str, ...] = ALGORITHMS
+    outages: tuple[LineOutage, ...] = ()  # scheduled line outages ([[outages]] grid, line, start_tick, end_tick)
 
     def __post_init__(self) -> None:
         p = self.protocol
@@ -87,6 +89,7 @@ class RunConfig:
             "trial": self.trial,
             "protocol": asdict(self.experiment.protocol),
             "learning": asdict(self.experiment.learning),
+            "outages": [asdict(o) for o in self.experiment.outages if o.grid == Path(self.grid).stem],
             "run": self.run_id,
         }
         return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]

@@ -11,7 +11,7 @@ from node_agent import qlearning as ql
 from node_agent.agent import TabularAgents
 from node_agent.weights import weight_matrices
 from orchestrator.config import ExperimentConfig
-from plant import spaces
+from plant import spaces, topology
 from plant.grid import Grid
 from plant.sim import PlantSim
 
@@ -37,24 +37,32 @@ class LocalEngine:
         self.grid, self.cfg, self.runs = grid, cfg, runs
         p = cfg.protocol
         trials = np.array([r.trial for r in runs])
-        self.plant = PlantSim(grid, p.seed, trials)
         self.agents = TabularAgents(grid.n_states, grid.n_actions, np.arange(grid.n_dist), p.seed, trials,
                                     cfg.learning, p.learn_steps)
-        wr, wv = {}, {}
-        for alg in {r.algorithm for r in runs}:
-            wr[alg], wv[alg] = weight_matrices(alg, grid.adjacency)
-        self.wr = np.stack([wr[r.algorithm] for r in runs])  # (B, N, N)
-        self.wv = np.stack([wv[r.algorithm] for r in runs])
+        self.plant = PlantSim(grid, p.seed, trials, cfg.outages)
+        self._topology_ticks = set(topology.changes(self.plant.outages))
+        self._set_weights(0)
         self.tick = 0
         self.cost = np.zeros((len(runs), p.total_steps))
         self.plant.reset(0)
         self.s = self.plant.node_states
         self.a, _ = self.agents.act(0, self.s)
 
+    def _set_weights(self, tick: int) -> None:
+        """WR and WV (B, N, N) over the distributor links in service at `tick`."""
+        adj = self.grid.adjacency
+        if self.plant.outages:
+            adj = topology.adjacency(self.grid, topology.in_service(self.grid, self.plant.outages, tick))
+        mats = {alg: weight_matrices(alg, adj) for alg in {r.algorithm for r in self.runs}}
+        self.wr = np.stack([mats[r.algorithm][0] for r in self.runs])
+        self.wv = np.stack([mats[r.algorithm][1] for r in self.runs])
+
     def step(self) -> np.ndarray:
         """Run one tick for every run; returns the step costs (B,)."""
         t, p, vw = self.tick, self.cfg.protocol, self.plant.views
-        self.plant.apply(spaces.requests(vw, self.a))
+        if t in self._topology_ticks:
+            self._set_weights(t)
+        self.plant.apply(spaces.requests(vw, self.a), t)
         r_t = self.plant.rewards
         s_tp1 = self.plant.node_states
         cost = spaces.step_cost(r_t)

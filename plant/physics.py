@@ -96,7 +96,7 @@ def line_conductance_s(c: Circuit, level: np.ndarray) -> np.ndarray:
     return c.level_s[np.asarray(level)]
 
 
-def assemble(c: Circuit, level: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def assemble(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Nodal conductance matrices (B, N, N) over distributors and injected currents (B, N) for levels (B, L).
 
     Sums run in a fixed order, element by element, so that a batch of one gives bit-for-bit the
@@ -107,9 +107,13 @@ def assemble(c: Circuit, level: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     g_pad = np.zeros((b_sz, n_lines + 1))  # column L is padding
     g = g_pad[:, :n_lines]
     g[...] = c.level_s[level]
+    if in_service is not None:
+        g *= in_service  # an open line conducts nothing
     g_diag = g_pad.copy()
     if c.city_line.size:
         g_diag[:, c.city_line] = c.city_series_s[np.arange(c.city_line.size), level[:, c.city_line]]
+        if in_service is not None:
+            g_diag[:, c.city_line] *= in_service[c.city_line]
     diag = g_diag[:, c.diag_lines[:, 0]]
     for j in range(1, c.diag_lines.shape[1]):
         diag += g_diag[:, c.diag_lines[:, j]]
@@ -122,15 +126,20 @@ def assemble(c: Circuit, level: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return gm.reshape(b_sz, n, n), rhs
 
 
-def solve(c: Circuit, level: np.ndarray) -> np.ndarray:
-    """Bus voltages (B, n_bus) in volts for resistor levels (B, L): distributors, cities, providers."""
+def solve(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None) -> np.ndarray:
+    """Bus voltages (B, n_bus) in volts for resistor levels (B, L): distributors, cities, providers.
+
+    `in_service` (L,) is 1 for closed lines and 0 for open ones (a city on an open line gets 0 V).
+    """
     level = np.atleast_2d(level)
-    gm, rhs = assemble(c, level)
+    gm, rhs = assemble(c, level, in_service)
     b_sz = level.shape[0]
     v = np.empty((b_sz, c.n_bus))
     v[:, : c.n_dist] = np.linalg.solve(gm, rhs[..., None])[..., 0]
     if c.city_line.size:
         ratio = c.city_ratio[np.arange(c.city_line.size), level[:, c.city_line]]
+        if in_service is not None:
+            ratio = ratio * in_service[c.city_line]
         v[:, c.n_dist : c.n_unknown] = v[:, c.city_owner] * ratio
     v[:, c.n_unknown :] = c.provider_volt
     return v

@@ -11,7 +11,7 @@ from dvf.service import Service, Stop, cpu_seconds, install_signal_handlers, run
 from dvf.transport import TransportConfig
 from node_agent.qlearning import weighted_sum
 from orchestrator.config import RunConfig
-from plant import spaces
+from plant import spaces, topology
 from plant.grid import load_grid
 from plant.sim import PlantSim
 
@@ -28,7 +28,8 @@ class Plant:
         self.keys = svc.keys
         self.grid = load_grid(rc.grid)
         self.p = rc.experiment.protocol
-        self.sim = PlantSim(self.grid, self.p.seed, np.array([rc.trial]))
+        self.sim = PlantSim(self.grid, self.p.seed, np.array([rc.trial]), rc.experiment.outages)
+        self.topology_ticks = set(topology.changes(self.sim.outages))
         vw = self.sim.views
         self.names = self.grid.distributors
         self.node_views = [np.flatnonzero(vw.owner == i) for i in range(self.grid.n_dist)]
@@ -174,7 +175,10 @@ class Plant:
             for name, m in reqs.items():
                 req[0, self.node_views[self.names.index(name)]] = m.requests
             held = tuple(sorted(set(self.names) - set(reqs)))
-            self.sim.apply(req)
+            if t in self.topology_ticks:
+                mask = topology.in_service(self.grid, self.sim.outages, t)
+                svc.log(t, "topology", open_lines=[self.grid.line_ids[k] for k in np.flatnonzero(mask == 0)])
+            self.sim.apply(req, t)
             r = self.sim.rewards
             self._costs.append(float(spaces.step_cost(r)[0]))
             if held:

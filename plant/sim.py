@@ -5,15 +5,17 @@ from __future__ import annotations
 import numpy as np
 
 from dvf import rng
-from plant import physics, spaces
+from plant import physics, spaces, topology
 from plant.grid import Grid
 
 
 class PlantSim:
     """Resistor levels and last solve of B runs of one grid (a distributed plant is B = 1)."""
 
-    def __init__(self, grid: Grid, seed: int, trials: np.ndarray) -> None:
+    def __init__(self, grid: Grid, seed: int, trials: np.ndarray, outages=()) -> None:
         self.grid = grid
+        self.outages = topology.for_grid(grid, outages)
+        self.in_service: np.ndarray | None = None  # None: every line in service
         self.circuit = physics.circuit(grid)
         self.views = spaces.views(grid)
         self.lines_views = physics.line_views(self.views.line, grid.n_lines)
@@ -28,21 +30,30 @@ class PlantSim:
         u = rng.uniform_from_key(self._reset_key, tick, np.arange(self.grid.n_lines))
         return np.minimum((u * self.circuit.n_levels).astype(np.int64), self.circuit.n_levels - 1)
 
+    def at_tick(self, tick: int) -> None:
+        """Put the scheduled outages of `tick` in force for the next solve."""
+        if self.outages:
+            mask = topology.in_service(self.grid, self.outages, tick)
+            self.in_service = None if mask.all() else mask
+
     def reset(self, tick: int) -> None:
         """Start an episode at `tick`: draw every resistor, solve; item 2 reads "same"."""
+        self.at_tick(tick)
         self.set_levels(self.reset_levels(tick))
 
     def set_levels(self, level: np.ndarray) -> None:
         """Put the resistors at given levels (B, L) as at an episode start and solve."""
         self.level = np.asarray(level, dtype=np.int64).reshape(self.level.shape).copy()
-        self.v_bus = physics.solve(self.circuit, self.level)
+        self.v_bus = physics.solve(self.circuit, self.level, self.in_service)
         self.line_state = spaces.line_states(self.views, self.v_bus, None, self.level)
 
-    def apply(self, req: np.ndarray) -> None:
-        """Arbitrate per-view requests (B, V), move the resistors, solve."""
+    def apply(self, req: np.ndarray, tick: int | None = None) -> None:
+        """Arbitrate per-view requests (B, V), move the resistors, solve (with the outages of `tick`)."""
+        if tick is not None:
+            self.at_tick(tick)
         change = physics.arbitrate(req, self.lines_views)
         self.level = physics.move(self.level, change, self.circuit.n_levels)
-        v_new = physics.solve(self.circuit, self.level)
+        v_new = physics.solve(self.circuit, self.level, self.in_service)
         self.line_state = spaces.line_states(self.views, v_new, self.v_bus, self.level)
         self.v_bus = v_new
 

@@ -1,0 +1,269 @@
+"""Separate hosts: every process in its own network namespace, linked by veth pairs to a bridge.
+
+The plant, the orchestrator and each distributor run in their own Linux network namespace with
+their own address; a "switch" namespace holds the bridge that every host's veth peer is attached
+to, so nothing touches the host's network and no traffic can leave the namespaces made here
+(there is no default route anywhere). Processes find each other only through explicit endpoints.
+On that network a node is killed with SIGKILL and restarted, and another node's link is cut
+(`ip link set ... down`) for a few seconds and restored.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.test_distributed import ROOT
+
+IP = shutil.which("ip") or "/usr/sbin/ip"
+PORT = 7447
+LEASE_MS = 500
+CUT_S = 3.0  # how long node D2's link stays down
+LEARN_STEPS = 9000
+POLL_S = 0.05
+RUN_FLAGS = ["--grid", "B", "--algorithm", "dvf", "--learn-steps", str(LEARN_STEPS), "--eval-steps", "0",
+             "--checkpoint-every", "300", "--tick-timeout", "2", "--lease-ms", str(LEASE_MS)]
+HOSTS = {"orch": 1, "plant": 2, "D0": 10, "D1": 11, "D2": 12, "D3": 13}  # host -> last octet
+
+
+def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run([IP, *args], capture_output=True, text=True, timeout=20, check=check)
+
+
+class Lab:
+    """Namespaces "<prefix>sw" (the bridge) and one per host, each host's eth0 on the bridge."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.prefix = f"dvf{os.getpid()}-"
+        self.net = f"10.213.{os.getpid() % 200 + 20}"
+        self.tmp = tmp
+        self.namespaces: list[str] = []
+        self.procs: list[subprocess.Popen] = []
+        self.files: list = []
+
+    def ns(self, host: str) -> str:
+        return f"{self.prefix}{host.lower()}"
+
+    def addr(self, host: str) -> str:
+        return f"{self.net}.{HOSTS[host]}"
+
+    def add_ns(self, name: str) -> None:
+        _ip("netns", "add", name)
+        self.namespaces.append(name)
+        _ip("-n", name, "link", "set", "lo", "up")
+
+    def build(self) -> None:
+        sw = self.ns("sw")
+        self.add_ns(sw)
+        _ip("-n", sw, "link", "add", "br0", "type", "bridge")
+        _ip("-n", sw, "link", "set", "br0", "up")
+        for host in HOSTS:
+            ns, port = self.ns(host), f"p-{host.lower()}"
+            self.add_ns(ns)
+            _ip("-n", ns, "link", "add", "eth0", "type", "veth", "peer", "name", port, "netns", sw)
+            _ip("-n", sw, "link", "set", port, "master", "br0")
+            _ip("-n", sw, "link", "set", port, "up")
+            _ip("-n", ns, "addr", "add", f"{self.addr(host)}/24", "dev", "eth0")
+            _ip("-n", ns, "link", "set", "eth0", "up")
+
+    def start(self, host: str, argv: list[str], tag: str) -> subprocess.Popen:
+        """Run `python -m dvf.cli argv` in host's namespace, output to <tmp>/proc-<tag>.log."""
+        f = (self.tmp / f"proc-{tag}.log").open("w")
+        self.files.append(f)
+        p = subprocess.Popen([IP, "netns", "exec", self.ns(host), sys.executable, "-m", "dvf.cli", *argv],
+                             cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
+                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self.procs.append(p)
+        return p
+
+    def link(self, host: str, state: str) -> None:
+        _ip("-n", self.ns(host), "link", "set", "eth0", state)
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+        for p in self.procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                pass
+        for f in self.files:
+            f.close()
+        for name in reversed(self.namespaces):
+            _ip("netns", "del", name, check=False)
+
+
+@pytest.fixture
+def lab(tmp_path):
+    if os.geteuid() != 0:
+        pytest.skip("network namespaces need root (ip netns add)")
+    if not Path(IP).exists():
+        pytest.skip("iproute2 `ip` not found")
+    probe = f"dvf{os.getpid()}-probe"
+    r = _ip("netns", "add", probe, check=False)
+    if r.returncode != 0:
+        pytest.skip(f"cannot create a network namespace here: {r.stderr.strip() or r.returncode}")
+    _ip("netns", "del", probe, check=False)
+    lb = Lab(tmp_path)
+    try:
+        try:
+            lb.build()
+        except subprocess.CalledProcessError as e:
+            pytest.skip(f"cannot build veth pairs and a bridge in namespaces: {' '.join(e.cmd)}: {e.stderr.strip()}")
+        yield lb
+    finally:
+        lb.close()
+
+
+class Events:
+    """events.jsonl read incrementally (only new complete lines are parsed)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.pos, self.all = path, 0, []
+        self.last_tick = -1
+
+    def poll(self) -> list[dict]:
+        if self.path.exists():
+            with self.path.open("rb") as f:
+                f.seek(self.pos)
+                chunk = f.read()
+            end = chunk.rfind(b"\n") + 1
+            self.pos += end
+            for line in chunk[:end].splitlines():
+                if line.strip():
+                    e = json.loads(line)
+                    self.all.append(e)
+                    if e["event"] == "cost":
+                        self.last_tick = max(self.last_tick, e["tick"])
+        return self.all
+
+    def find(self, pred, after: int = 0) -> dict | None:
+        return next((e for e in self.poll()[after:] if pred(e)), None)
+
+    def wait(self, pred, timeout: float, after: int = 0, procs=()) -> dict | None:
+        """The first event from index `after` matching pred, polling until timeout (None if none)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            e = self.find(pred, after)
+            if e is not None or time.monotonic() > deadline:
+                return e
+            dead = [p for p in procs if p.poll() is not None]
+            if dead:
+                return self.find(pred, after)
+            time.sleep(POLL_S)
+
+
+def _until(cond, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(POLL_S)
+    return True
+
+
+def _is(event: str, **fields):
+    return lambda e: e["event"] == event and all(e.get(k) == v for k, v in fields.items())
+
+
+def _held(evs: list[dict], node: str) -> int:
+    return sum(1 for e in evs if e["event"] == "cost" and node in e.get("held", []))
+
+
+def _tail(tmp: Path) -> str:
+    return "\n".join(f"--- {p.name}\n{p.read_text()[-1500:]}" for p in sorted(tmp.glob("proc-*.log")))
+
+
+@pytest.mark.timeout(300)
+def test_separate_hosts_kill_9_restart_and_link_cut(lab, tmp_path):
+    out = tmp_path / "out"
+    run = ["--run-id", f"netns-{os.getpid()}", "--checkpoint-dir", str(tmp_path / "checkpoints"), *RUN_FLAGS]
+    orch_ep = f"tcp/{lab.addr('orch')}:{PORT}"
+    orch = lab.start("orch", ["orchestrator", *run, "--listen", orch_ep, "--out", str(out), "--quiet"], "orch")
+
+    def peer(host: str) -> list[str]:
+        return ["--connect", orch_ep, "--listen", f"tcp/{lab.addr(host)}:0"]
+
+    lab.start("plant", ["plant", *run, *peer("plant")], "plant")
+    node_argv = {d: ["node", "--id", d, *run, *peer(d)] for d in ("D0", "D1", "D2", "D3")}
+    nodes = {d: lab.start(d, argv, d) for d, argv in node_argv.items()}
+    ev = Events(out / "events.jsonl")
+    ckpt = tmp_path / "checkpoints" / "node-D1.ckpt"
+
+    def ticks_past(n: int, timeout: float) -> bool:
+        return ev.wait(lambda e: e["event"] == "cost" and e["tick"] > n, timeout, procs=[orch]) is not None
+
+    assert ticks_past(350, 90), f"ticks did not flow across namespaces\n{_tail(tmp_path)}"
+    assert _until(ckpt.exists, 30), "D1 wrote no checkpoint"
+
+    # ---- fault 1: kill -9 node D1, then restart it with the same command line ----------------
+    mark = len(ev.poll())
+    t_kill = time.time()
+    nodes["D1"].kill()
+    leave1 = ev.wait(_is("leave", role="node", id="D1"), 10, mark)
+    assert leave1 is not None, f"no leave of D1 after kill -9\n{_tail(tmp_path)}"
+    kill_detect_s = leave1["time"] - t_kill
+    assert kill_detect_s < 1.0, kill_detect_s
+    gone_at = ev.last_tick
+    assert ticks_past(gone_at + 200, 30), f"the grid stalled without D1\n{_tail(tmp_path)}"
+    assert any("D1" in e.get("held", []) for e in ev.poll()[mark:] if e["event"] == "cost"), "D1 not held"
+    nodes["D1"].wait(timeout=10)
+    mark = len(ev.poll())
+    t_restart = time.time()
+    nodes["D1"] = lab.start("D1", node_argv["D1"], "D1-restarted")
+    restore = ev.wait(_is("restore", who="node/D1"), 45, mark, procs=[orch])
+    assert restore is not None, f"restarted D1 did not restore its checkpoint\n{_tail(tmp_path)}"
+    assert restore["checkpoint_tick"] > 0 and len(restore["q_sha256"]) == 64
+    joined1 = ev.wait(_is("joined", who="node/D1"), 45, mark, procs=[orch])
+    assert joined1 is not None, f"restarted D1 did not join the run\n{_tail(tmp_path)}"
+    rejoin_s = joined1["time"] - t_restart
+
+    # ---- fault 2: cut node D2's link for CUT_S seconds, then restore it ----------------------
+    back_at = joined1["tick"]
+    assert ticks_past(back_at + 100, 30), f"no ticks after D1 rejoined\n{_tail(tmp_path)}"
+    mark = len(ev.poll())
+    t_cut = time.time()
+    lab.link("D2", "down")
+    time.sleep(CUT_S)  # the fault's duration, deliberately
+    lab.link("D2", "up")
+    t_up = time.time()
+    leave2 = ev.find(_is("leave", role="node", id="D2"), mark)
+    assert leave2 is not None, f"D2's cut link was not noticed within {CUT_S} s\n{_tail(tmp_path)}"
+    cut_detect_s = leave2["time"] - t_cut
+    after_leave = ev.poll().index(leave2) + 1
+    join2 = ev.wait(_is("join", role="node", id="D2"), 45, after_leave, procs=[orch])
+    assert join2 is not None, f"D2 did not come back after its link was restored\n{_tail(tmp_path)}"
+    relink_s = join2["time"] - t_up
+    same_instance = join2["instance"] == leave2["instance"]
+
+    # ---- the run ends by itself -------------------------------------------------------------
+    try:
+        rc = orch.wait(timeout=150)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"the run did not finish (last tick {ev.last_tick})\n{_tail(tmp_path)}")
+    evs = ev.poll()
+    assert rc == 0, f"orchestrator exit code {rc}\n{_tail(tmp_path)}"
+    assert any(e["event"] == "done" for e in evs)
+    held_d1, held_d2 = _held(evs, "D1"), _held(evs, "D2")
+    assert 0 < held_d1 < LEARN_STEPS and 0 < held_d2 < LEARN_STEPS
+    d2_events = [e for e in evs[after_leave:] if e.get("who") == "node/D2" and e["event"] != "cost"]
+    print(f"\nnetns {lab.prefix}*, subnet {lab.net}.0/24, lease {LEASE_MS} ms")
+    print(f"kill -9 D1: loss detected in {kill_detect_s * 1000:.0f} ms; {held_d1} ticks held; "
+          f"restart to joined {rejoin_s:.2f} s (restored checkpoint tick {restore['checkpoint_tick']})")
+    print(f"cut D2 {CUT_S:g} s: loss detected in {cut_detect_s * 1000:.0f} ms; {held_d2} ticks held; "
+          f"link up to join {relink_s:.2f} s ({'same' if same_instance else 'new'} instance)")
+    print(f"D2 after the cut: {[e['event'] for e in d2_events][:10]}")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["nodes"]["D2"]["updates"] > 0 and summary["nodes"]["D1"]["updates"] > 0

@@ -1,0 +1,102 @@
+"""Scheduled line outages: physics without the line, neighbours re-weighted, engines still equal."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+
+from orchestrator.config import load_experiment
+from orchestrator.engine import LocalEngine, RunSpec
+from orchestrator.experiment import cost_sha256
+from plant import physics, spaces, topology
+from plant.grid import GridError, load_grid
+from plant.topology import LineOutage
+from tests.test_distributed import DVF, ROOT
+
+
+def test_an_open_line_carries_nothing_and_its_city_goes_dark():
+    g = load_grid("D")
+    c = physics.circuit(g)
+    lv = np.zeros((1, g.n_lines), dtype=np.int64)
+    mask = topology.in_service(g, [LineOutage("D", 9, 0, 10)], 5)
+    v = physics.solve(c, lv, mask)
+    assert v[0, g.bus_index("C4")] == 0.0
+    assert spaces.shortfall_volt(g, v)[0, g.cities.index("C4")] == g.city_v_des_volt[g.cities.index("C4")]
+    res = physics.kcl_residual_a(c, lv, v)  # KCL still holds where the open line is simply absent
+    gl = physics.line_conductance_s(c, lv)
+    li = g.line_ids.index(9)
+    res[0, g.line_a[li]] -= gl[0, li] * (v[0, g.line_a[li]] - v[0, g.line_b[li]])
+    res[0, g.line_b[li]] += gl[0, li] * (v[0, g.line_a[li]] - v[0, g.line_b[li]])
+    assert np.abs(res).max() < 1e-9
+
+
+def test_an_open_tie_line_equals_a_grid_without_it(grid_file):
+    g = load_grid("D")
+    lv = np.random.default_rng(0).integers(0, 6, size=(8, g.n_lines))
+    mask = topology.in_service(g, [LineOutage("D", 6, 0, 10)], 0)
+    v_open = physics.solve(physics.circuit(g), lv, mask)
+    # the same grid, file rewritten without line 6
+    text = (ROOT / "configs/grids/D.toml").read_text()
+    start = text.index("[[lines]]\nid = 6")
+    end = text.index("[[lines]]", start + 5)
+    g2 = load_grid(grid_file(text[:start] + text[end:], "D"))
+    keep = [k for k, lid in enumerate(g.line_ids) if lid != 6]
+    v2 = physics.solve(physics.circuit(g2), lv[:, keep])
+    np.testing.assert_allclose(v_open, v2, rtol=1e-12, atol=1e-12)
+    adj = topology.adjacency(g, mask)
+    assert not adj[g.node_index("D2"), g.node_index("D6")] and adj[g.node_index("D2"), g.node_index("D1")]
+
+
+def test_an_outage_that_strands_distributors_is_refused():
+    with pytest.raises(GridError, match="without a provider"):
+        topology.for_grid(load_grid("B"), [LineOutage("B", 4, 10, 20)])
+    with pytest.raises(GridError, match="no such line"):
+        topology.for_grid(load_grid("B"), [LineOutage("B", 99, 10, 20)])
+
+
+def test_engine_reweights_neighbours_during_an_outage():
+    cfg = load_experiment(ROOT / "configs/experiments/outages.toml", ["protocol.learn_steps=1200",
+                                                                      "protocol.eval_steps=300"])
+    cfg = _with_outages(cfg, [LineOutage("D", 6, 400, 900)])
+    e = LocalEngine(load_grid("D"), cfg, [RunSpec("dvf", 0)])
+    i2, i6 = e.grid.node_index("D2"), e.grid.node_index("D6")
+    for _ in range(500):
+        e.step()
+    assert e.wv[0, i2, i6] == 0.0 and e.wv[0, i2, i2] == pytest.approx(1 / 3)
+    for _ in range(500):
+        e.step()
+    assert e.wv[0, i2, i6] == pytest.approx(1 / 4)
+    base = LocalEngine(load_grid("D"), _with_outages(cfg, []), [RunSpec("dvf", 0)])
+    c_out, c_base = e.run(), base.run()
+    np.testing.assert_array_equal(c_out[0, :400], c_base[0, :400])
+    assert not np.array_equal(c_out[0, 400:900], c_base[0, 400:900])
+
+
+def _with_outages(cfg, outages):
+    from dataclasses import replace
+
+    return replace(cfg, outages=tuple(outages))
+
+
+@pytest.mark.timeout(300)
+def test_distributed_run_with_an_outage_equals_the_engine(tmp_path):
+    exp = tmp_path / "exp.toml"
+    exp.write_text((ROOT / "configs/experiments/outages.toml").read_text()
+                   .replace("start_tick = 70000", "start_tick = 500").replace("end_tick = 90000", "end_tick = 1300")
+                   .replace("start_tick = 100000", "start_tick = 1400").replace("end_tick = 101000", "end_tick = 1450"))
+    cfg = load_experiment(exp, ["protocol.learn_steps=1600", "protocol.eval_steps=400"])
+    p = subprocess.run([*DVF, "up", "--grid", "D", "--algorithm", "dvf", "--config", str(exp), "--learn-steps", "1600",
+                        "--eval-steps", "400", "--out", str(tmp_path / "run")], capture_output=True, text=True,
+                       timeout=280, cwd=ROOT)
+    assert p.returncode == 0, p.stderr[-2000:]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    e = LocalEngine(load_grid("D"), cfg, [RunSpec("dvf", 0)])
+    assert summary["runs"][0]["cost_series_sha256"] == cost_sha256(e.run()[0])
+    assert summary["held_ticks"] == 0
+    ev = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    topo = [x for x in ev if x["event"] == "topology"]
+    assert [x["tick"] for x in topo] == [500, 1300, 1400, 1450]
+    assert topo[0]["open_lines"] == [6] and topo[1]["open_lines"] == []
