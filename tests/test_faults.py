@@ -71,18 +71,22 @@ def test_kill_9_and_rejoin_a_node(tmp_path):
         ckpt = tmp_path / "checkpoints" / "node-D1.ckpt"
         assert ckpt.exists()
         sha_before = q_sha_of_checkpoint(ckpt)
+        t_restart = time.time()
         restarted = subprocess.Popen(victim["argv"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         assert wait_until(lambda: any(e["event"] == "restore" and e["who"] == "node/D1" for e in events(tmp_path)), 30)
         restore = next(e for e in events(tmp_path) if e["event"] == "restore" and e["who"] == "node/D1")
         assert restore["q_sha256"] == sha_before  # the table after restore is the last checkpoint
         assert wait_until(lambda: any(e["event"] == "joined" and e["who"] == "node/D1" for e in events(tmp_path)), 30)
+        joined = next(e for e in events(tmp_path) if e["event"] == "joined" and e["who"] == "node/D1")
+        rejoin_s = joined["time"] - t_restart
         assert up.wait(timeout=150) == 0
         restarted.wait(timeout=30)
         summary = json.loads((tmp_path / "summary.json").read_text())
         held = [e for e in events(tmp_path) if e["event"] == "cost" and "D1" in e.get("held", [])]
         assert 0 < len(held) < 12000
         assert summary["nodes"]["D1"]["updates"] > 0
-        print(f"loss detected in {detect_s * 1000:.1f} ms; {len(held)} ticks held while D1 was away")
+        print(f"loss detected in {detect_s * 1000:.1f} ms; rejoined {rejoin_s:.2f} s after the restart "
+              f"(process start included); {len(held)} ticks held while D1 was away")
     finally:
         for p in (up, restarted):
             if p is not None and p.poll() is None:
@@ -181,3 +185,64 @@ def test_a_flood_of_bad_messages_changes_nothing(tmp_path):
     assert sent[0] > 50
     dropped = sum(sum(v.values()) for v in summary["bad_messages"].values())
     assert dropped > 50, summary["bad_messages"]
+
+
+@pytest.mark.timeout(300)
+def test_chaos_random_kills_restarts_and_bursts_of_bad_messages(tmp_path):
+    import random
+
+    rnd = random.Random(7)
+    up = start_up(tmp_path, "--grid", "D", "--algorithm", "dvf", "--learn-steps", "9000", "--eval-steps", "0",
+                  "--checkpoint-every", "200", "--tick-timeout", "2")
+    stop, sent = threading.Event(), [0]
+    restarted: list[subprocess.Popen] = []
+    faults = []
+    th = None
+    try:
+        assert wait_until(lambda: last_tick(tmp_path) > 300, 90), "run did not get going"
+        orch = pid_of(tmp_path, "orchestrator")
+        endpoint = orch["argv"][orch["argv"].index("--listen") + 1]
+        run = orch["argv"][orch["argv"].index("--run-id") + 1]
+        th = threading.Thread(target=flood, args=(endpoint, run, stop, sent), daemon=True)
+        th.start()
+        current = {r["id"]: r for r in json.loads((tmp_path / "pids.json").read_text()) if r["role"] == "node"}
+        for victim in rnd.sample(sorted(current), 3):
+            row = current[victim]
+            t0 = last_tick(tmp_path)
+            os.kill(row["pid"], signal.SIGKILL)
+            assert wait_until(lambda v=victim: sum(e["event"] == "leave" and e.get("id") == v
+                                                   for e in events(tmp_path)) > sum(f[0] == v for f in faults), 10)
+            assert wait_until(lambda t0=t0: last_tick(tmp_path) > t0 + 100, 30), "stalled after a kill"
+            ckpt = tmp_path / "checkpoints" / f"node-{victim}.ckpt"
+            sha = q_sha_of_checkpoint(ckpt)
+            p = subprocess.Popen(row["argv"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            restarted.append(p)
+            current[victim] = {**row, "pid": p.pid}
+            faults.append((victim, sha))
+            n_restores = sum(f[0] == victim for f in faults)
+            assert wait_until(lambda v=victim, n=n_restores: sum(e["event"] == "restore" and e["who"] == f"node/{v}"
+                                                                 for e in events(tmp_path)) >= n, 30)
+        assert up.wait(timeout=200) == 0
+    finally:
+        stop.set()
+        if th is not None:
+            th.join(timeout=10)
+        for p in restarted:
+            if p.poll() is None:
+                p.kill()
+        if up.poll() is None:
+            os.killpg(up.pid, signal.SIGKILL)
+    ev = events(tmp_path)
+    restores = [e for e in ev if e["event"] == "restore"]
+    for victim, sha in faults:  # every table after a restore is that node's last checkpoint
+        assert any(e["who"] == f"node/{victim}" and e["q_sha256"] == sha for e in restores), victim
+    assert sum(e["event"] == "leave" for e in ev) >= len(faults)
+    assert any(e["event"] == "done" for e in ev)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert sum(sum(v.values()) for v in summary["bad_messages"].values()) > 50
+    assert not np_isnan_any(summary)
+
+
+def np_isnan_any(summary: dict) -> bool:
+    return summary["runs"][0]["learn_avg_cost"] is None or summary["runs"][0]["learn_avg_cost"] != \
+        summary["runs"][0]["learn_avg_cost"]
