@@ -114,6 +114,20 @@ class Service:
             self.bad[str(e).split(" ")[0].rstrip(":")] += 1
             return None
 
+    def accept(self, item: Item, kind: type[wire.Msg], sender: str | None = None) -> wire.Msg | None:
+        """The message of an item if it follows the contract and comes from `sender`, else None (counted).
+
+        `sender` "@key" means the last segment of the item's key: nobody may publish on another's key.
+        """
+        m = self.decode(item, kind)
+        if m is None:
+            return None
+        want = item.key.rsplit("/", 1)[-1] if sender == "@key" else sender
+        if want is not None and m.sender != want:
+            self.bad["spoof"] += 1
+            return None
+        return m
+
     # ---- sending -----------------------------------------------------------------------------
     def publisher(self, key: str) -> zenoh.Publisher:
         """A declared publisher; BLOCK congestion control, since a dropped tick message stalls a run.

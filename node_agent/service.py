@@ -107,18 +107,16 @@ class Node:
                 svc.log(t or 0, "neighbour-left", neighbour=ident)
             return
         if item.tag == "ctl":
-            m = svc.decode(item, wire.Control)
-            if m is not None and m.sender == "orchestrator":
+            m = svc.accept(item, wire.Control, "orchestrator")
+            if m is not None:
                 self.started = True
                 self.stopped = self.stopped or m.cmd == "stop"
             return
         if item.tag == "obs":
-            m = svc.decode(item, wire.Obs)
+            m = svc.accept(item, wire.Obs, "plant")
             if m is None:
                 return
-            if m.sender != "plant":
-                svc.bad["spoof"] += 1
-            elif not all(0 <= x < self.n_states for x in (m.state, m.state if m.act_state is None else m.act_state)):
+            if not all(0 <= x < self.n_states for x in (m.state, m.state if m.act_state is None else m.act_state)):
                 svc.bad["bad-state"] += 1
             elif m.tick > self.p.total_steps:
                 svc.bad["future"] += 1
@@ -129,21 +127,13 @@ class Node:
                 self.obs[m.tick] = m
             return
         if item.tag == "reward":
-            m = svc.decode(item, wire.GlobalReward)
-            if m is None:
-                return
-            if m.sender != "plant":
-                svc.bad["spoof"] += 1
-            elif self._in_window(m.tick):
+            m = svc.accept(item, wire.GlobalReward, "plant")
+            if m is not None and self._in_window(m.tick):
                 self.grw[m.tick] = m.reward
             return
         if item.tag == "nb":
-            m = svc.decode(item, wire.Neighbour)
+            m = svc.accept(item, wire.Neighbour, "@key")
             if m is None:
-                return
-            key_node = item.key.rsplit("/", 1)[-1]
-            if m.sender != key_node:
-                svc.bad["spoof"] += 1
                 return
             if m.sender not in self.neighbours:
                 svc.bad["unknown-sender"] += 1

@@ -71,13 +71,10 @@ class Orchestrator:
             ev.write("leave" if item.delete else "join", role=role, id=ident, instance=inst)
             return
         if item.tag == "log":
-            m = svc.decode(item, wire.Log)
+            m = svc.accept(item, wire.Log, "@key")
             if m is None:
                 return
             who = "/".join(item.key.split("/")[-2:])
-            if who.split("/")[-1] != m.sender:
-                svc.bad["spoof"] += 1
-                return
             if m.event == "ready":
                 digest = m.data.get("digest")
                 if digest != self.rc.digest():
@@ -95,12 +92,10 @@ class Orchestrator:
                          **{k: v for k, v in m.data.items() if k not in ("time", "event", "who", "tick")})
             return
         if item.tag == "cost":
-            m = svc.decode(item, wire.Cost)
+            m = svc.accept(item, wire.Cost, "plant")
             if m is None:
                 return
-            if m.sender != "plant":
-                svc.bad["spoof"] += 1
-            elif costs is not None and 0 <= m.tick and m.tick + len(m.costs) <= costs.size:
+            if costs is not None and 0 <= m.tick and m.tick + len(m.costs) <= costs.size:
                 costs[m.tick : m.tick + len(m.costs)] = m.costs
                 for k, c in enumerate(m.costs):
                     t = m.tick + k

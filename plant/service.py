@@ -72,11 +72,8 @@ class Plant:
                     self.tick_expected.discard(ident)  # gone: its lines hold from now on
             return
         if item.tag == "ctl":
-            m = self.svc.decode(item, wire.Control)
+            m = self.svc.accept(item, wire.Control, "orchestrator")
             if m is None:
-                return
-            if m.sender != "orchestrator":
-                self.svc.bad["spoof"] += 1
                 return
             if m.cmd == "stop":
                 self.stopped = True
@@ -86,13 +83,10 @@ class Plant:
                 self.expected = {n for n in m.expected if n in self.names}
             return
         if item.tag == "req":
-            m = self.svc.decode(item, wire.Request)
+            m = self.svc.accept(item, wire.Request, "@key")
             if m is None:
                 return
-            key_node = item.key.rsplit("/", 1)[-1]
-            if m.sender != key_node:
-                self.svc.bad["spoof"] += 1
-            elif m.sender not in self.names:
+            if m.sender not in self.names:
                 self.svc.bad["unknown-sender"] += 1
             elif m.tick != t:
                 self.svc.bad["stale" if m.tick < t else "future"] += 1
