@@ -59,6 +59,7 @@ class Node:
         self.partial_ticks = 0
         self.ckpt = Path(rc.checkpoint_dir) / f"node-{name}.ckpt" if rc.checkpoint_dir else None
         self.restored_tick: int | None = None
+        self.replay = False  # set when a new plant instance appears mid-run
         if self.ckpt is not None:
             got = checkpoint.guard(self.ckpt, self._ckpt_meta(), shapes={"q": self.agents.q.shape})
             if got is not None:
@@ -101,6 +102,10 @@ class Node:
             except wire.WireError:
                 return
             live = self.alive.setdefault(f"{role}/{ident}", set())
+            if role == "plant" and not item.delete and t is not None and inst not in live:
+                # A restarted plant goes on from its checkpoint: follow it back to that tick.
+                self.replay = True
+                self.obs.clear()
             (live.discard if item.delete else live.add)(inst)
             if role == "node" and not live and ident in self.member_from:
                 del self.member_from[ident]
@@ -120,7 +125,7 @@ class Node:
                 svc.bad["bad-state"] += 1
             elif m.tick > self.p.total_steps:
                 svc.bad["future"] += 1
-            elif t is not None and m.tick < t:
+            elif t is not None and m.tick < t and not self.replay:
                 svc.bad["stale"] += 1
             else:
                 # Any newer tick is kept: a node that fell behind (or just joined) catches up to it.
@@ -226,14 +231,16 @@ class Node:
         s_prev = a_prev = None
         every = self.rc.checkpoint_every
         while True:
-            if not self._wait(lambda t=self.t: any(k >= t for k in self.obs), None):
+            if not self._wait(lambda t=self.t: any(k >= t or self.replay for k in self.obs), None):
                 break
             t = max(self.obs)
-            if t > self.t:
-                # The plant went on without us (we lagged or held): no transition spans the gap.
-                svc.log(t, "skipped", ticks=t - self.t)
+            if t != self.t:
+                # The plant went on without us (we lagged or were held), or a restarted plant went
+                # back to its checkpoint: no transition spans the jump.
+                svc.log(t, "rewind" if t < self.t else "skipped", ticks=t - self.t)
                 s_prev = a_prev = None
                 self.t = t
+            self.replay = False
             need_grw = self.rc.algorithm == "global" and s_prev is not None and t - 1 < self.p.learn_steps
             if need_grw and not self._wait(lambda t=t: t in self.grw, None):
                 break

@@ -55,7 +55,14 @@ class Orchestrator:
         self.progress = progress
         self.ready: dict[str, str] = {}  # "role/id" -> instance
         self.byes: dict[str, dict] = {}
+        self.plant_instances: set[str] = set()
+        self.granted = 0
         self.bad_reports: dict[str, dict] = {}
+
+    @property
+    def plant_alive(self) -> bool:
+        """Whether a plant instance holds a liveliness token now."""
+        return bool(self.plant_instances)
 
     def _ctl(self, cmd: str, until: int) -> None:
         self.svc.put(self.keys.ctl, wire.Control(self.keys.run, 0, "orchestrator", cmd=cmd, until=until,
@@ -69,6 +76,9 @@ class Orchestrator:
             except wire.WireError:
                 return
             ev.write("leave" if item.delete else "join", role=role, id=ident, instance=inst)
+            if role == "plant":
+                live = self.plant_instances
+                (live.discard if item.delete else live.add)(inst)
             return
         if item.tag == "log":
             m = svc.accept(item, wire.Log, "@key")
@@ -81,9 +91,12 @@ class Orchestrator:
                     raise OrchestratorError(
                         f"{who} runs a different configuration (digest {digest}, mine {self.rc.digest()}); "
                         f"start every process with the same --grid, --algorithm, --seed, --trial, steps and --run-id")
-                if who not in self.ready:
-                    ev.write("ready", who=who, instance=m.data.get("instance"))
-                self.ready[who] = str(m.data.get("instance"))
+                inst = str(m.data.get("instance"))
+                if self.ready.get(who) != inst:
+                    ev.write("ready", who=who, instance=inst)
+                    if who == "plant/plant" and self.granted:
+                        self._ctl("grant", self.granted)  # a restarted plant needs its grant again
+                self.ready[who] = inst
             else:
                 if m.event == "bye":
                     self.byes[who] = m.data
@@ -127,7 +140,7 @@ class Orchestrator:
             if item is not None:
                 self._handle(item)
         t0 = time.perf_counter()
-        granted = min(total, WINDOW)
+        self.granted = granted = min(total, WINDOW)
         self._ctl("start", granted)
         self.events.write("phase", phase="learn" if self.p.learn_steps else "eval", tick=0)
         costs = np.full(total, np.nan)
@@ -150,9 +163,11 @@ class Orchestrator:
                 done = new_done
                 last_progress = time.monotonic()
                 if granted < total and granted - done < WINDOW // 2:
-                    granted = min(total, done + WINDOW)
+                    self.granted = granted = min(total, done + WINDOW)
                     self._ctl("grant", granted)
             elif time.monotonic() - last_progress > stall:
+                if not self.plant_alive and time.monotonic() - last_progress < self.rc.start_timeout_s:
+                    continue  # the plant is gone: give it until the start timeout to come back
                 raise OrchestratorError(f"no tick completed for {stall:g} s (stuck at tick {done}); "
                                         f"is the plant process alive? see events.jsonl")
         bar.close()

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 
-from dvf import wire
+from dvf import checkpoint, wire
 from dvf.service import Service, Stop, cpu_seconds, install_signal_handlers, run_profiled, thread_cpu_seconds
 from dvf.transport import TransportConfig
 from node_agent.qlearning import weighted_sum
@@ -49,6 +50,8 @@ class Plant:
         self._held: dict[str, list[str]] = {}
         self._cost_t0 = 0
         self._last_flush = time.monotonic()
+        self.ckpt = Path(rc.checkpoint_dir) / "plant.ckpt" if rc.checkpoint_dir else None
+        self.snap: tuple | None = None
 
     def _flush_costs(self) -> None:
         if self._costs:
@@ -98,8 +101,45 @@ class Plant:
                 reqs[m.sender] = m
 
     # ---- publishing ----------------------------------------------------------------------------
+    # ---- checkpoints -----------------------------------------------------------------------------
+    def _ckpt_meta(self) -> dict:
+        return {"role": "plant", "id": "plant", "digest": self.rc.digest()}
+
+    def save_checkpoint(self) -> None:
+        """Write the state at the start of the last published tick (no-op without a directory)."""
+        if self.ckpt is None or self.snap is None:
+            return
+        tick, arrays, flags = self.snap
+        self.ckpt.parent.mkdir(parents=True, exist_ok=True)
+        checkpoint.save(self.ckpt, arrays, {**self._ckpt_meta(), "tick": tick, **flags})
+
+    def _restore(self) -> int | None:
+        """Put the simulation back at its checkpoint and republish that tick; returns the tick or None."""
+        if self.ckpt is None:
+            return None
+        got = checkpoint.guard(self.ckpt, self._ckpt_meta())
+        if got is None:
+            return None
+        a, meta = got
+        self.sim.level, self.sim.v_bus, self.sim.line_state = a["sim_level"], a["sim_v_bus"], a["sim_line_state"]
+        tick = int(meta["tick"])
+        self._cost_t0 = tick  # the orchestrator takes the replayed costs over the ones it had
+        self.sim.at_tick(tick)
+        self._publish_obs(tick, a["s_next"], None if meta["no_act"] else a["s_act"],
+                          None if meta["no_reward"] else a["r"], bool(meta["final"]), a["v_bus"], a["level"])
+        self.svc.log(tick, "restore", checkpoint_tick=tick)
+        return tick
+
     def _publish_obs(self, tick: int, s_next: np.ndarray, s_act: np.ndarray | None, r: np.ndarray | None,
                      final: bool, v_bus: np.ndarray, level: np.ndarray) -> None:
+        # What a restarted plant needs to publish this tick again and carry on from it.
+        self.snap = (tick, {
+            "sim_level": self.sim.level.copy(), "sim_v_bus": self.sim.v_bus.copy(),
+            "sim_line_state": self.sim.line_state.copy(), "s_next": np.asarray(s_next).copy(),
+            "s_act": np.asarray(s_next if s_act is None else s_act).copy(),
+            "r": np.zeros((1, self.grid.n_dist)) if r is None else r.copy(),
+            "v_bus": v_bus.copy(), "level": level.copy()},
+            {"no_act": s_act is None, "no_reward": r is None, "final": bool(final)})
         vw = self.sim.views
         run = self.keys.run
         self.tick_expected = {n for n in self.expected if self.alive.get(n)}
@@ -125,6 +165,12 @@ class Plant:
     # ---- the run -------------------------------------------------------------------------------
     def run(self) -> int:
         """Wait for start, then tick until the end; returns an exit code."""
+        try:
+            return self._run()
+        finally:
+            self.save_checkpoint()  # also on SIGTERM/SIGINT
+
+    def _run(self) -> int:
         svc, keys, total = self.svc, self.keys, self.p.total_steps
         svc.subscribe(keys.req("*"), "req")
         svc.subscribe(keys.ctl, "ctl")
@@ -145,11 +191,17 @@ class Plant:
             item = svc.get(0.05)
             if item is not None:
                 self._handle(item, -1, dummy)
-        self.sim.reset(0)
-        self._publish_obs(0, self.sim.node_states[0], None, None, total == 0, self.sim.v_bus[0], self.sim.level[0])
+        t0 = self._restore()
+        if t0 is None:
+            t0 = 0
+            self.sim.reset(0)
+            self._publish_obs(0, self.sim.node_states[0], None, None, total == 0, self.sim.v_bus[0],
+                              self.sim.level[0])
+        every = self.rc.checkpoint_every
         stamps = np.zeros(total + 1)
-        stamps[0] = time.perf_counter()
-        for t in range(total):
+        stamps[t0] = time.perf_counter()
+        t = t0
+        for t in range(t0, total):
             reqs: dict[str, wire.Request] = {}
             deadline = time.monotonic() + self.rc.tick_timeout_s
             while not self.stopped:
@@ -186,7 +238,9 @@ class Plant:
                 s_act = self.sim.node_states[0]
             self._publish_obs(t + 1, s_next, s_act, r, t + 1 == total, v_bus, level)
             stamps[t + 1] = time.perf_counter()
-        dt_us = np.diff(stamps[: t + 2]) * 1e6 if total else np.zeros(1)
+            if every and (t + 1) % every == 0:
+                self.save_checkpoint()
+        dt_us = np.diff(stamps[t0 : t + 2]) * 1e6 if total > t0 else np.zeros(1)
         tick_us = {"p50": round(float(np.median(dt_us)), 1), "p99": round(float(np.percentile(dt_us, 99)), 1),
                    "mean": round(float(dt_us.mean()), 1)}
         svc.log(total, "bye", bad=dict(svc.bad), cpu_s=cpu_seconds(), main_thread_cpu_s=thread_cpu_seconds(),

@@ -246,3 +246,30 @@ def test_chaos_random_kills_restarts_and_bursts_of_bad_messages(tmp_path):
 def np_isnan_any(summary: dict) -> bool:
     return summary["runs"][0]["learn_avg_cost"] is None or summary["runs"][0]["learn_avg_cost"] != \
         summary["runs"][0]["learn_avg_cost"]
+
+
+@pytest.mark.timeout(240)
+def test_the_plant_killed_and_restarted_resumes_from_its_checkpoint(tmp_path):
+    up = start_up(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "6000", "--eval-steps", "0",
+                  "--checkpoint-every", "300", "--tick-timeout", "2")
+    restarted = None
+    try:
+        assert wait_until(lambda: last_tick(tmp_path) > 1000, 90), "run did not get going"
+        plant = pid_of(tmp_path, "plant")
+        os.kill(plant["pid"], signal.SIGKILL)
+        assert wait_until(lambda: any(e["event"] == "leave" and e.get("role") == "plant" for e in events(tmp_path)), 10)
+        _arrays, meta = checkpoint.load(tmp_path / "checkpoints" / "plant.ckpt")
+        restarted = subprocess.Popen(plant["argv"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        assert wait_until(lambda: any(e["event"] == "restore" and e["who"] == "plant/plant"
+                                      for e in events(tmp_path)), 30)
+        restore = next(e for e in events(tmp_path) if e["event"] == "restore" and e["who"] == "plant/plant")
+        assert restore["checkpoint_tick"] == meta["tick"] and meta["tick"] % 300 == 0
+        assert up.wait(timeout=180) == 0
+        summary = json.loads((tmp_path / "summary.json").read_text())
+        assert summary["runs"][0]["learn_avg_cost"] is not None  # every tick has its cost
+        rewinds = [e for e in events(tmp_path) if e["event"] == "rewind"]
+        assert len({e["who"] for e in rewinds}) == 4  # every node followed the plant back
+    finally:
+        for p in (up, restarted):
+            if p is not None and p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL) if p is up else p.kill()
