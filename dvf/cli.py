@@ -195,8 +195,8 @@ def cmd_grid(args: argparse.Namespace) -> int:
 # ---- distributed run ---------------------------------------------------------------------------
 
 
-def _add_run(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--grid", required=True, help="grid name (A, B, C, D) or path to a grid TOML")
+def _add_run(p: argparse.ArgumentParser, grid_required: bool = True) -> None:
+    p.add_argument("--grid", required=grid_required, help="grid name (A, B, C, D) or path to a grid TOML")
     p.add_argument("--algorithm", default="dvf", help="global, local, dreward or dvf (default dvf)")
     p.add_argument("--trial", type=int, default=0, help="trial index: selects the random streams (default 0)")
     _add_protocol(p, trials=False)
@@ -300,8 +300,27 @@ def cmd_orchestrator(args: argparse.Namespace) -> int:
 
 def cmd_up(args: argparse.Namespace) -> int:
     """Every process of one distributed run on this machine, as Zenoh peers on loopback."""
-    from orchestrator.launcher import up
+    from orchestrator.launcher import resume, up
 
+    if args.resume is not None:
+        try:
+            code = resume(Path(args.resume))
+        except ValueError as e:
+            raise UserError(str(e)) from None
+        args.out = args.resume
+    elif args.grid is None:
+        raise UserError("give --grid for a new run, or --resume DIR to continue a stopped one")
+    else:
+        code = _up_new(args, up)
+    if code == 0:
+        summary = json.loads((Path(args.out) / "summary.json").read_text())
+        run = summary["runs"][0]
+        print(f"{run['grid']}/{run['algorithm']} trial {run['trial']}: eval avg cost {run['eval_avg_cost']}, "
+              f"{summary.get('ticks_per_second')} ticks/s, cost_series_sha256 {run['cost_series_sha256'][:16]}...")
+    return code
+
+
+def _up_new(args: argparse.Namespace, up) -> int:
     rc = _run_config(args)
     args.run_id = rc.run_id
     if args.checkpoint_dir is None:
@@ -309,13 +328,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         ckpt = Path(args.out) / "checkpoints"
         shutil.rmtree(ckpt, ignore_errors=True)
         args.checkpoint_dir = str(ckpt)
-    code = up(rc.grid, _common_argv(args), Path(args.out))
-    if code == 0:
-        summary = json.loads((Path(args.out) / "summary.json").read_text())
-        run = summary["runs"][0]
-        print(f"{run['grid']}/{run['algorithm']} trial {run['trial']}: eval avg cost {run['eval_avg_cost']}, "
-              f"{summary.get('ticks_per_second')} ticks/s, cost_series_sha256 {run['cost_series_sha256'][:16]}...")
-    return code
+    return up(rc.grid, _common_argv(args), Path(args.out))
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -366,8 +379,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_solve)
 
     p = sub.add_parser("up", help="a whole distributed run on this machine (one process per distributor)")
-    _add_run(p)
+    _add_run(p, grid_required=False)
     p.add_argument("--out", default="runs/up", help="output directory (default runs/up)")
+    p.add_argument("--resume", metavar="DIR", help="continue the stopped run in DIR (its pids.json and checkpoints)")
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("demo", help="learn grid B over Zenoh; compare with the engine and the local baseline")

@@ -31,12 +31,24 @@ def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str) ->
 def up(grid: str, common: list[str], out_dir: Path, endpoint: str | None = None) -> int:
     """Run every process of one run until the orchestrator ends; returns its exit code."""
     out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "events.jsonl").unlink(missing_ok=True)
+    return _launch(process_table(grid, common, out_dir, endpoint or free_tcp_endpoint()), out_dir)
+
+
+def resume(out_dir: Path) -> int:
+    """Start a stopped run again from DIR/pids.json; every process restores from its checkpoint."""
+    try:
+        rows = json.loads((out_dir / "pids.json").read_text())
+        assert isinstance(rows, list) and all({"role", "id", "argv"} <= set(r) for r in rows)
+    except (OSError, ValueError, AssertionError):
+        raise ValueError(f"{out_dir / 'pids.json'}: missing or not a pids.json written by dvf up; "
+                         f"give the --out directory of an earlier run") from None
+    return _launch([{k: r[k] for k in ("role", "id", "argv")} for r in rows], out_dir)
+
+
+def _launch(rows: list[dict], out_dir: Path) -> int:
     logs = out_dir / "logs"
-    logs.mkdir(exist_ok=True)
-    for f in ("events.jsonl",):
-        (out_dir / f).unlink(missing_ok=True)
-    endpoint = endpoint or free_tcp_endpoint()
-    rows = process_table(grid, common, out_dir, endpoint)
+    logs.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     procs: list[subprocess.Popen] = []
     files = []
@@ -45,7 +57,7 @@ def up(grid: str, common: list[str], out_dir: Path, endpoint: str | None = None)
             if row["role"] == "orchestrator":
                 p = subprocess.Popen(row["argv"], env=env, stdout=sys.stdout, stderr=sys.stderr)
             else:
-                f = (logs / f"{row['role']}-{row['id']}.log").open("w")
+                f = (logs / f"{row['role']}-{row['id']}.log").open("a")
                 files.append(f)
                 p = subprocess.Popen(row["argv"], env=env, stdout=f, stderr=subprocess.STDOUT)
             row["pid"] = p.pid

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dvf import wire
+from dvf import checkpoint, wire
 from dvf.service import Service, Stop, cpu_seconds, install_signal_handlers
 from dvf.transport import TransportConfig
 from orchestrator.config import RunConfig
@@ -57,7 +57,32 @@ class Orchestrator:
         self.byes: dict[str, dict] = {}
         self.plant_instances: set[str] = set()
         self.granted = 0
+        self.costs: np.ndarray | None = None
+        self.ckpt = Path(rc.checkpoint_dir) / "orchestrator.ckpt" if rc.checkpoint_dir else None
         self.bad_reports: dict[str, dict] = {}
+
+    def _ckpt_meta(self) -> dict:
+        return {"role": "orchestrator", "id": "orchestrator", "digest": self.rc.digest()}
+
+    def save_checkpoint(self) -> None:
+        """Write the costs gathered so far and the grant (no-op without a directory or before start)."""
+        if self.ckpt is None or self.costs is None:
+            return
+        self.ckpt.parent.mkdir(parents=True, exist_ok=True)
+        checkpoint.save(self.ckpt, {"costs": self.costs}, {**self._ckpt_meta(), "granted": self.granted})
+
+    def _restore(self, costs: np.ndarray) -> int | None:
+        """Costs and grant of a run this orchestrator already started; returns the grant or None."""
+        if self.ckpt is None:
+            return None
+        got = checkpoint.guard(self.ckpt, self._ckpt_meta(), shapes={"costs": costs.shape})
+        if got is None:
+            return None
+        costs[...] = got[0]["costs"]
+        self.granted = int(got[1]["granted"])
+        self.events.write("restore", who="orchestrator/orchestrator", granted=self.granted,
+                          ticks=int(np.count_nonzero(~np.isnan(costs))))
+        return self.granted
 
     @property
     def plant_alive(self) -> bool:
@@ -129,8 +154,10 @@ class Orchestrator:
                           trial=self.rc.trial, seed=self.p.seed, learn_steps=self.p.learn_steps,
                           eval_steps=self.p.eval_steps, digest=self.rc.digest())
         need = {"plant/plant", *(f"node/{n}" for n in self.names)}
+        costs = np.full(total, np.nan)
+        restored = self._restore(costs)
         deadline = time.monotonic() + self.rc.start_timeout_s
-        while not need <= set(self.ready):
+        while restored is None and not need <= set(self.ready):
             left = deadline - time.monotonic()
             if left <= 0:
                 missing = sorted(need - set(self.ready))
@@ -140,10 +167,14 @@ class Orchestrator:
             if item is not None:
                 self._handle(item)
         t0 = time.perf_counter()
-        self.granted = granted = min(total, WINDOW)
-        self._ctl("start", granted)
-        self.events.write("phase", phase="learn" if self.p.learn_steps else "eval", tick=0)
-        costs = np.full(total, np.nan)
+        if restored is None:
+            self.granted = granted = min(total, WINDOW)
+            self._ctl("start", granted)
+            self.events.write("phase", phase="learn" if self.p.learn_steps else "eval", tick=0)
+        else:
+            granted = self.granted  # carry on: the plant and nodes already run (or restore too)
+            self._ctl("grant", granted)
+        self.costs = costs
         held: list = []
         done = 0
         bar = _bar(total, self.progress, f"{self.grid.name}/{self.rc.algorithm}")
@@ -165,6 +196,9 @@ class Orchestrator:
                 if granted < total and granted - done < WINDOW // 2:
                     self.granted = granted = min(total, done + WINDOW)
                     self._ctl("grant", granted)
+                every = self.rc.checkpoint_every
+                if every and done // every > (done - (new_done - done)) // every:
+                    self.save_checkpoint()
             elif time.monotonic() - last_progress > stall:
                 if not self.plant_alive and time.monotonic() - last_progress < self.rc.start_timeout_s:
                     continue  # the plant is gone: give it until the start timeout to come back
@@ -211,9 +245,11 @@ def main(tc: TransportConfig, rc: RunConfig, out_dir: Path, progress: bool = Tru
             orch = Orchestrator(svc, rc, out_dir, progress)
             try:
                 return orch.run()
-            except (Stop, OrchestratorError):
+            except OrchestratorError:
                 orch._ctl("stop", 0)  # let the plant and nodes exit too
                 raise
+            finally:
+                orch.save_checkpoint()
     except Stop:
         return 130
     finally:

@@ -19,6 +19,7 @@ from plant.sim import PlantSim
 HELLO_EVERY_S = 0.5
 COST_BATCH = 32  # ticks of cost per message to the orchestrator
 COST_FLUSH_S = 0.05  # s; flush a partial batch at least this often
+RESEND_BATCH = 4096  # ticks of cost per message when resending the history
 
 
 class Plant:
@@ -52,8 +53,17 @@ class Plant:
         self._last_flush = time.monotonic()
         self.ckpt = Path(rc.checkpoint_dir) / "plant.ckpt" if rc.checkpoint_dir else None
         self.snap: tuple | None = None
+        self.history: list[float] = []  # every tick's cost, to resend to a restarted orchestrator
+        self.orchestrators: set[str] = set()
+        self._resend = False
 
     def _flush_costs(self) -> None:
+        if self._resend:
+            self._resend = False
+            done = self.history[: self._cost_t0]
+            for lo in range(0, len(done), RESEND_BATCH):
+                self.svc.put(self.keys.cost, wire.Cost(self.keys.run, lo, "plant",
+                                                       costs=tuple(done[lo : lo + RESEND_BATCH]), held={}))
         if self._costs:
             self.svc.put(self.keys.cost, wire.Cost(self.keys.run, self._cost_t0, "plant",
                                                    costs=tuple(self._costs), held=self._held))
@@ -68,6 +78,10 @@ class Plant:
                 role, ident, inst = self.keys.parse_alive(item.key)
             except wire.WireError:
                 return
+            if role == "orchestrator" and not item.delete:
+                if self.started and inst not in self.orchestrators:
+                    self._resend = True  # a restarted orchestrator lost what we sent meanwhile
+                self.orchestrators.add(inst)
             if role == "node":
                 live = self.alive.setdefault(ident, set())
                 (live.discard if item.delete else live.add)(inst)
@@ -111,7 +125,8 @@ class Plant:
             return
         tick, arrays, flags = self.snap
         self.ckpt.parent.mkdir(parents=True, exist_ok=True)
-        checkpoint.save(self.ckpt, arrays, {**self._ckpt_meta(), "tick": tick, **flags})
+        history = np.array(self.history[:tick], dtype=np.float64)
+        checkpoint.save(self.ckpt, {**arrays, "history": history}, {**self._ckpt_meta(), "tick": tick, **flags})
 
     def _restore(self) -> int | None:
         """Put the simulation back at its checkpoint and republish that tick; returns the tick or None."""
@@ -124,6 +139,8 @@ class Plant:
         self.sim.level, self.sim.v_bus, self.sim.line_state = a["sim_level"], a["sim_v_bus"], a["sim_line_state"]
         tick = int(meta["tick"])
         self._cost_t0 = tick  # the orchestrator takes the replayed costs over the ones it had
+        self.history = a["history"].tolist()
+        self._resend = True  # whoever orchestrates now gets every cost up to the checkpoint
         self.sim.at_tick(tick)
         self._publish_obs(tick, a["s_next"], None if meta["no_act"] else a["s_act"],
                           None if meta["no_reward"] else a["r"], bool(meta["final"]), a["v_bus"], a["level"])
@@ -207,7 +224,8 @@ class Plant:
             while not self.stopped:
                 if self.granted > t and all(n in reqs for n in self.tick_expected):
                     break
-                if self._costs and (self.granted <= t or time.monotonic() - self._last_flush > COST_FLUSH_S):
+                if (self._costs or self._resend) and (self.granted <= t or self._resend
+                                                      or time.monotonic() - self._last_flush > COST_FLUSH_S):
                     self._flush_costs()  # never sit on costs the orchestrator needs to grant more
                 wait = deadline - time.monotonic()
                 if wait <= 0 and self.granted > t:
@@ -227,6 +245,7 @@ class Plant:
             self.sim.apply(req, t)
             r = self.sim.rewards
             self._costs.append(float(spaces.step_cost(r)[0]))
+            self.history.append(self._costs[-1])
             if held:
                 self._held[str(t)] = list(held)
             if len(self._costs) >= COST_BATCH or t + 1 == total:

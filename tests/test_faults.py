@@ -273,3 +273,35 @@ def test_the_plant_killed_and_restarted_resumes_from_its_checkpoint(tmp_path):
         for p in (up, restarted):
             if p is not None and p.poll() is None:
                 os.killpg(p.pid, signal.SIGKILL) if p is up else p.kill()
+
+
+@pytest.mark.timeout(240)
+def test_a_stopped_run_resumes_with_dvf_up_resume(tmp_path):
+    import math
+
+    up = start_up(tmp_path, "--grid", "B", "--algorithm", "dreward", "--learn-steps", "5000", "--eval-steps", "1000",
+                  "--checkpoint-every", "500")
+    try:
+        assert wait_until(lambda: last_tick(tmp_path) > 1500, 90), "run did not get going"
+        os.killpg(up.pid, signal.SIGINT)  # Ctrl-C: every process saves and exits
+        up.wait(timeout=30)
+    finally:
+        if up.poll() is None:
+            os.killpg(up.pid, signal.SIGKILL)
+    ck = tmp_path / "checkpoints"
+    assert {p.name for p in ck.iterdir()} >= {"plant.ckpt", "orchestrator.ckpt", *(f"node-D{i}.ckpt" for i in range(4))}
+    stopped_at = last_tick(tmp_path)
+    p = subprocess.run([*DVF, "up", "--resume", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=200)
+    assert p.returncode == 0, p.stderr[-2000:]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    run = summary["runs"][0]
+    assert not math.isnan(run["learn_avg_cost"]) and not math.isnan(run["eval_avg_cost"])
+    ev = events(tmp_path)
+    who = {e["who"] for e in ev if e["event"] == "restore"}
+    assert {"plant/plant", "orchestrator/orchestrator", "node/D0", "node/D3"} <= who
+    assert last_tick(tmp_path) == 5999 and stopped_at < 5999
+
+
+def test_resume_without_a_run_is_one_clear_line(tmp_path):
+    p = subprocess.run([*DVF, "up", "--resume", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "pids.json" in p.stderr and len(p.stderr.strip().splitlines()) == 1
