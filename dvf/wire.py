@@ -165,7 +165,11 @@ class Cost(Msg):
 
 @dataclass(frozen=True)
 class Control(Msg):
-    """Orchestrator -> all: ``cmd`` start | grant | stop; ``until`` = ticks the plant may run."""
+    """Orchestrator -> all: ``cmd`` start | grant | stop | resend.
+
+    ``until``: for start and grant, the plant may run the ticks below it; for resend, the first tick
+    whose cost the orchestrator lacks (the plant sends its costs again from there).
+    """
 
     KIND: ClassVar[str] = "ctl"
     cmd: str
@@ -183,7 +187,7 @@ class Log(Msg):
 
 
 KINDS: dict[str, type[Msg]] = {c.KIND: c for c in (Obs, Neighbour, Request, GlobalReward, Cost, Control, Log)}
-CONTROL_COMMANDS = ("start", "grant", "stop")
+CONTROL_COMMANDS = ("start", "grant", "stop", "resend")
 
 _HEADER = {"run", "tick", "sender"}
 # (name, base type, optional) of each kind's body fields, from the annotations, computed once.

@@ -19,6 +19,7 @@ from plant.grid import load_grid
 
 WINDOW = 256  # ticks the plant may run ahead of the last cost the orchestrator has logged
 BYE_TIMEOUT_S = 5.0
+RESEND_AFTER_S = 3.0  # s without progress before asking the plant to resend costs
 
 
 class OrchestratorError(RuntimeError):
@@ -178,8 +179,10 @@ class Orchestrator:
         held: list = []
         done = 0
         bar = _bar(total, self.progress, f"{self.grid.name}/{self.rc.algorithm}")
-        stall = max(10.0, 3 * self.rc.tick_timeout_s)
-        last_progress = time.monotonic()
+        # A cut link can freeze zenoh's receive threads for up to 10 s (its socket linger), so give
+        # up only well after that; before, ask the plant for costs that may have been lost.
+        stall = max(30.0, 3 * self.rc.tick_timeout_s)
+        last_progress = last_resend = time.monotonic()
         while done < total:
             item = svc.get(0.5)
             if item is not None:
@@ -191,15 +194,21 @@ class Orchestrator:
                 if done < self.p.learn_steps <= new_done:
                     self.events.write("phase", phase="eval", tick=self.p.learn_steps)
                 bar.update(new_done - done)
-                done = new_done
+                prev, done = done, new_done
                 last_progress = time.monotonic()
                 if granted < total and granted - done < WINDOW // 2:
                     self.granted = granted = min(total, done + WINDOW)
                     self._ctl("grant", granted)
                 every = self.rc.checkpoint_every
-                if every and done // every > (done - (new_done - done)) // every:
+                if every and done // every > prev // every:
                     self.save_checkpoint()
-            elif time.monotonic() - last_progress > stall:
+                continue
+            now = time.monotonic()
+            if now - max(last_progress, last_resend) > RESEND_AFTER_S and self.plant_alive:
+                last_resend = now
+                self._ctl("resend", done)
+                self.events.write("resend", tick=done)
+            if now - last_progress > stall:
                 if not self.plant_alive and time.monotonic() - last_progress < self.rc.start_timeout_s:
                     continue  # the plant is gone: give it until the start timeout to come back
                 raise OrchestratorError(f"no tick completed for {stall:g} s (stuck at tick {done}); "

@@ -56,12 +56,13 @@ class Plant:
         self.history: list[float] = []  # every tick's cost, to resend to a restarted orchestrator
         self.orchestrators: set[str] = set()
         self._resend = False
+        self._resend_from = 0
 
     def _flush_costs(self) -> None:
         if self._resend:
             self._resend = False
             done = self.history[: self._cost_t0]
-            for lo in range(0, len(done), RESEND_BATCH):
+            for lo in range(self._resend_from, len(done), RESEND_BATCH):
                 self.svc.put(self.keys.cost, wire.Cost(self.keys.run, lo, "plant",
                                                        costs=tuple(done[lo : lo + RESEND_BATCH]), held={}))
         if self._costs:
@@ -80,7 +81,7 @@ class Plant:
                 return
             if role == "orchestrator" and not item.delete:
                 if self.started and inst not in self.orchestrators:
-                    self._resend = True  # a restarted orchestrator lost what we sent meanwhile
+                    self._resend, self._resend_from = True, 0  # a restarted orchestrator lost what we sent
                 self.orchestrators.add(inst)
             if role == "node":
                 live = self.alive.setdefault(ident, set())
@@ -94,6 +95,8 @@ class Plant:
                 return
             if m.cmd == "stop":
                 self.stopped = True
+            elif m.cmd == "resend":
+                self._resend, self._resend_from = True, max(0, m.until)
             else:
                 self.started = True
                 self.granted = max(self.granted, m.until)
@@ -140,7 +143,7 @@ class Plant:
         tick = int(meta["tick"])
         self._cost_t0 = tick  # the orchestrator takes the replayed costs over the ones it had
         self.history = a["history"].tolist()
-        self._resend = True  # whoever orchestrates now gets every cost up to the checkpoint
+        self._resend, self._resend_from = True, 0  # whoever orchestrates now gets every cost up to here
         self.sim.at_tick(tick)
         self._publish_obs(tick, a["s_next"], None if meta["no_act"] else a["s_act"],
                           None if meta["no_reward"] else a["r"], bool(meta["final"]), a["v_bus"], a["level"])

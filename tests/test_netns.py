@@ -6,6 +6,10 @@ to, so nothing touches the host's network and no traffic can leave the namespace
 (there is no default route anywhere). Processes find each other only through explicit endpoints.
 On that network a node is killed with SIGKILL and restarted, and another node's link is cut
 (`ip link set ... down`) for a few seconds and restored.
+
+While the link is down the healthy processes stall too (zenoh 1.10 closes the dead peer's TCP
+socket with SO_LINGER 10 s, a blocking close() in its RX runtime threads, until the link is back
+or 10 s pass); the test prints how many ticks completed during the cut but does not assert it.
 """
 
 from __future__ import annotations
@@ -259,11 +263,19 @@ def test_separate_hosts_kill_9_restart_and_link_cut(lab, tmp_path):
     held_d1, held_d2 = _held(evs, "D1"), _held(evs, "D2")
     assert 0 < held_d1 < LEARN_STEPS and 0 < held_d2 < LEARN_STEPS
     d2_events = [e for e in evs[after_leave:] if e.get("who") == "node/D2" and e["event"] != "cost"]
+    # How the healthy processes fared while D2 was cut off (reported, not asserted: see the module doc).
+    during = [e for e in evs[mark:] if e["time"] <= join2["time"]]
+    stamps = [e["time"] for e in during if e["event"] == "cost"]
+    all_held = sum(1 for e in during if e["event"] == "cost" and len(e.get("held", [])) == 4)
+    gap = max((b - a for a, b in zip([t_cut, *stamps], [*stamps, join2["time"]], strict=True)), default=0.0)
+    others = sorted({f"{e['role']}/{e['id']}" for e in during if e["event"] == "leave" and e.get("id") != "D2"})
     print(f"\nnetns {lab.prefix}*, subnet {lab.net}.0/24, lease {LEASE_MS} ms")
     print(f"kill -9 D1: loss detected in {kill_detect_s * 1000:.0f} ms; {held_d1} ticks held; "
           f"restart to joined {rejoin_s:.2f} s (restored checkpoint tick {restore['checkpoint_tick']})")
     print(f"cut D2 {CUT_S:g} s: loss detected in {cut_detect_s * 1000:.0f} ms; {held_d2} ticks held; "
           f"link up to join {relink_s:.2f} s ({'same' if same_instance else 'new'} instance)")
+    print(f"  during the cut: {len(stamps)} ticks completed, {all_held} held by every node, longest pause "
+          f"{gap:.2f} s, other processes seen leaving: {others or 'none'}")
     print(f"D2 after the cut: {[e['event'] for e in d2_events][:10]}")
     summary = json.loads((out / "summary.json").read_text())
     assert summary["nodes"]["D2"]["updates"] > 0 and summary["nodes"]["D1"]["updates"] > 0
