@@ -64,6 +64,12 @@ def _launch(rows: list[dict], out_dir: Path) -> int:
             procs.append(p)
         (out_dir / "pids.json").write_text(json.dumps(rows, indent=1))
         rc = procs[0].wait()
+        if rc < 0 and procs[1].poll() is None:
+            # The orchestrator was killed, not finished: the run goes on without it until someone
+            # starts it again (its argv is in pids.json); the plant ends when the run does.
+            print(f"dvf up: the orchestrator was killed (signal {-rc}); the run goes on: restart it with "
+                  f"the argv in {out_dir / 'pids.json'}", file=sys.stderr)
+            rc = procs[1].wait()
         _stop(procs[1:], grace=STOP_GRACE_S)
         return rc
     except KeyboardInterrupt:

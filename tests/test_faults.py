@@ -305,3 +305,28 @@ def test_a_stopped_run_resumes_with_dvf_up_resume(tmp_path):
 def test_resume_without_a_run_is_one_clear_line(tmp_path):
     p = subprocess.run([*DVF, "up", "--resume", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "pids.json" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.timeout(240)
+def test_the_orchestrator_killed_and_restarted_finishes_the_run(tmp_path):
+    import math
+
+    up = start_up(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "5000", "--eval-steps", "1000",
+                  "--checkpoint-every", "300")
+    restarted = None
+    try:
+        assert wait_until(lambda: last_tick(tmp_path) > 1200, 90), "run did not get going"
+        orch = pid_of(tmp_path, "orchestrator")
+        os.kill(orch["pid"], signal.SIGKILL)
+        time.sleep(1.0)  # a deliberate outage of the orchestrator (the plant stops at its grant)
+        restarted = subprocess.Popen(orch["argv"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        assert restarted.wait(timeout=180) == 0
+        up.wait(timeout=60)
+    finally:
+        for p in (up, restarted):
+            if p is not None and p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL) if p is up else p.kill()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    run = summary["runs"][0]
+    assert not math.isnan(run["learn_avg_cost"]) and not math.isnan(run["eval_avg_cost"])
+    assert any(e["event"] == "restore" and e["who"] == "orchestrator/orchestrator" for e in events(tmp_path))
