@@ -42,6 +42,30 @@ def start_up(out: Path, *args: str) -> subprocess.Popen:
                             stderr=subprocess.DEVNULL, start_new_session=True)
 
 
+class Run:
+    """A `dvf up` in its own process group plus the processes restarted by hand; all killed on exit."""
+
+    def __init__(self, out: Path, *args: str) -> None:
+        self.up = start_up(out, *args)
+        self.restarted: list[subprocess.Popen] = []
+
+    def restart(self, row: dict) -> subprocess.Popen:
+        """Start a process again with its command line from pids.json."""
+        p = subprocess.Popen(row["argv"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        self.restarted.append(p)
+        return p
+
+    def __enter__(self) -> Run:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for p in self.restarted:
+            if p.poll() is None:
+                p.kill()
+        if self.up.poll() is None:
+            os.killpg(self.up.pid, signal.SIGKILL)
+
+
 def pid_of(out: Path, ident: str) -> dict:
     return next(r for r in json.loads((out / "pids.json").read_text()) if r["id"] == ident)
 
@@ -53,10 +77,8 @@ def q_sha_of_checkpoint(path: Path) -> str:
 
 @pytest.mark.timeout(240)
 def test_kill_9_and_rejoin_a_node(tmp_path):
-    up = start_up(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "12000", "--eval-steps", "0",
-                  "--checkpoint-every", "300")
-    restarted = None
-    try:
+    with Run(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "12000", "--eval-steps", "0",
+             "--checkpoint-every", "300") as run:
         assert wait_until(lambda: last_tick(tmp_path) > 900, 90), "run did not get going"
         victim = pid_of(tmp_path, "D1")
         t_kill = time.time()
@@ -72,14 +94,14 @@ def test_kill_9_and_rejoin_a_node(tmp_path):
         assert ckpt.exists()
         sha_before = q_sha_of_checkpoint(ckpt)
         t_restart = time.time()
-        restarted = subprocess.Popen(victim["argv"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        restarted = run.restart(victim)
         assert wait_until(lambda: any(e["event"] == "restore" and e["who"] == "node/D1" for e in events(tmp_path)), 30)
         restore = next(e for e in events(tmp_path) if e["event"] == "restore" and e["who"] == "node/D1")
         assert restore["q_sha256"] == sha_before  # the table after restore is the last checkpoint
         assert wait_until(lambda: any(e["event"] == "joined" and e["who"] == "node/D1" for e in events(tmp_path)), 30)
         joined = next(e for e in events(tmp_path) if e["event"] == "joined" and e["who"] == "node/D1")
         rejoin_s = joined["time"] - t_restart
-        assert up.wait(timeout=150) == 0
+        assert run.up.wait(timeout=150) == 0
         restarted.wait(timeout=30)
         summary = json.loads((tmp_path / "summary.json").read_text())
         held = [e for e in events(tmp_path) if e["event"] == "cost" and "D1" in e.get("held", [])]
@@ -87,17 +109,11 @@ def test_kill_9_and_rejoin_a_node(tmp_path):
         assert summary["nodes"]["D1"]["updates"] > 0
         print(f"loss detected in {detect_s * 1000:.1f} ms; rejoined {rejoin_s:.2f} s after the restart "
               f"(process start included); {len(held)} ticks held while D1 was away")
-    finally:
-        for p in (up, restarted):
-            if p is not None and p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL) if p is up else p.kill()
 
 
 @pytest.mark.timeout(240)
 def test_sigterm_saves_the_table_and_a_restart_restores_it(tmp_path):
-    up = start_up(tmp_path, "--grid", "B", "--algorithm", "dreward", "--learn-steps", "8000", "--eval-steps", "0")
-    restarted = None
-    try:
+    with Run(tmp_path, "--grid", "B", "--algorithm", "dreward", "--learn-steps", "8000", "--eval-steps", "0") as run:
         assert wait_until(lambda: last_tick(tmp_path) > 600, 90)
         victim = pid_of(tmp_path, "D2")
         os.kill(victim["pid"], signal.SIGTERM)
@@ -106,15 +122,11 @@ def test_sigterm_saves_the_table_and_a_restart_restores_it(tmp_path):
         _arrays, meta = checkpoint.load(ckpt)
         assert meta["tick"] > 600 and meta["id"] == "D2"
         sha = q_sha_of_checkpoint(ckpt)
-        restarted = subprocess.Popen(victim["argv"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        run.restart(victim)
         assert wait_until(lambda: any(e["event"] == "restore" and e["who"] == "node/D2" for e in events(tmp_path)), 30)
         restore = next(e for e in events(tmp_path) if e["event"] == "restore" and e["who"] == "node/D2")
         assert restore["q_sha256"] == sha and restore["checkpoint_tick"] == meta["tick"]
-        assert up.wait(timeout=150) == 0
-    finally:
-        for p in (up, restarted):
-            if p is not None and p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL) if p is up else p.kill()
+        assert run.up.wait(timeout=150) == 0
 
 
 @pytest.mark.timeout(120)
@@ -240,39 +252,28 @@ def test_chaos_random_kills_restarts_and_bursts_of_bad_messages(tmp_path):
     assert any(e["event"] == "done" for e in ev)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert sum(sum(v.values()) for v in summary["bad_messages"].values()) > 50
-    assert not np_isnan_any(summary)
-
-
-def np_isnan_any(summary: dict) -> bool:
-    return summary["runs"][0]["learn_avg_cost"] is None or summary["runs"][0]["learn_avg_cost"] != \
-        summary["runs"][0]["learn_avg_cost"]
+    assert summary["runs"][0]["learn_avg_cost"] == summary["runs"][0]["learn_avg_cost"]  # not NaN: no tick lost
 
 
 @pytest.mark.timeout(240)
 def test_the_plant_killed_and_restarted_resumes_from_its_checkpoint(tmp_path):
-    up = start_up(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "6000", "--eval-steps", "0",
-                  "--checkpoint-every", "300", "--tick-timeout", "2")
-    restarted = None
-    try:
+    with Run(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "6000", "--eval-steps", "0",
+             "--checkpoint-every", "300", "--tick-timeout", "2") as run:
         assert wait_until(lambda: last_tick(tmp_path) > 1000, 90), "run did not get going"
         plant = pid_of(tmp_path, "plant")
         os.kill(plant["pid"], signal.SIGKILL)
         assert wait_until(lambda: any(e["event"] == "leave" and e.get("role") == "plant" for e in events(tmp_path)), 10)
         _arrays, meta = checkpoint.load(tmp_path / "checkpoints" / "plant.ckpt")
-        restarted = subprocess.Popen(plant["argv"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        run.restart(plant)
         assert wait_until(lambda: any(e["event"] == "restore" and e["who"] == "plant/plant"
                                       for e in events(tmp_path)), 30)
         restore = next(e for e in events(tmp_path) if e["event"] == "restore" and e["who"] == "plant/plant")
         assert restore["checkpoint_tick"] == meta["tick"] and meta["tick"] % 300 == 0
-        assert up.wait(timeout=180) == 0
+        assert run.up.wait(timeout=180) == 0
         summary = json.loads((tmp_path / "summary.json").read_text())
         assert summary["runs"][0]["learn_avg_cost"] is not None  # every tick has its cost
         rewinds = [e for e in events(tmp_path) if e["event"] == "rewind"]
         assert len({e["who"] for e in rewinds}) == 4  # every node followed the plant back
-    finally:
-        for p in (up, restarted):
-            if p is not None and p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL) if p is up else p.kill()
 
 
 @pytest.mark.timeout(240)
@@ -311,21 +312,15 @@ def test_resume_without_a_run_is_one_clear_line(tmp_path):
 def test_the_orchestrator_killed_and_restarted_finishes_the_run(tmp_path):
     import math
 
-    up = start_up(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "5000", "--eval-steps", "1000",
-                  "--checkpoint-every", "300")
-    restarted = None
-    try:
+    with Run(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "5000", "--eval-steps", "1000",
+             "--checkpoint-every", "300") as run:
         assert wait_until(lambda: last_tick(tmp_path) > 1200, 90), "run did not get going"
         orch = pid_of(tmp_path, "orchestrator")
         os.kill(orch["pid"], signal.SIGKILL)
         time.sleep(1.0)  # a deliberate outage of the orchestrator (the plant stops at its grant)
-        restarted = subprocess.Popen(orch["argv"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        restarted = run.restart(orch)
         assert restarted.wait(timeout=180) == 0
-        up.wait(timeout=60)
-    finally:
-        for p in (up, restarted):
-            if p is not None and p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL) if p is up else p.kill()
+        run.up.wait(timeout=60)
     summary = json.loads((tmp_path / "summary.json").read_text())
     run = summary["runs"][0]
     assert not math.isnan(run["learn_avg_cost"]) and not math.isnan(run["eval_avg_cost"])
