@@ -338,6 +338,26 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return demo(Path(args.out), args.grid, args.learn_steps, args.eval_steps)
 
 
+def cmd_router(args: argparse.Namespace) -> int:
+    """A Zenoh router (for client-mode deployments)."""
+    from dvf.router import main as router_main
+
+    return router_main(_transport(args))
+
+
+def cmd_compose(args: argparse.Namespace) -> int:
+    """Write the docker-compose file of a grid."""
+    from orchestrator.compose import compose_yaml
+
+    text = compose_yaml(args.grid, args.algorithm, args.learn_steps, args.eval_steps)
+    if args.out == "-":
+        sys.stdout.write(text)
+    else:
+        Path(args.out).write_text(text)
+        print(f"wrote {args.out}")
+    return 0
+
+
 # ---- parser ------------------------------------------------------------------------------------
 
 
@@ -408,6 +428,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(p)
     _add_transport(p)
     p.set_defaults(func=cmd_node)
+
+    p = sub.add_parser("router", help="a Zenoh router for client-mode deployments (compose, many hosts)")
+    _add_transport(p, mode="router")
+    p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("compose", help="write the docker-compose file of a grid")
+    p.add_argument("--grid", required=True, help="grid name or path")
+    p.add_argument("--algorithm", default="dvf", help="global, local, dreward or dvf (default dvf)")
+    p.add_argument("--learn-steps", dest="learn_steps", type=int, default=60000, help="learning ticks (default 60000)")
+    p.add_argument("--eval-steps", dest="eval_steps", type=int, default=60000, help="evaluation ticks (default 60000)")
+    p.add_argument("--out", default="-", help="file to write (default: standard output)")
+    p.set_defaults(func=cmd_compose)
 
     p = sub.add_parser("grid", help="validate and describe a grid")
     p.add_argument("--grid", required=True, help="grid name or path")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("dvf", "plant", "node_agent", "orchestrator")
-ZENOH_ALLOWED = {"dvf/transport.py", "dvf/service.py", "plant/service.py", "node_agent/service.py",
+ZENOH_ALLOWED = {"dvf/transport.py", "dvf/service.py", "dvf/router.py", "plant/service.py", "node_agent/service.py",
                  "orchestrator/service.py"}
 KERNELS = {"dvf/rng.py": set(), "plant/physics.py": {"plant.grid"}, "plant/spaces.py": {"plant.grid"},
            "node_agent/qlearning.py": set(), "node_agent/weights.py": set()}
