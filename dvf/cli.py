@@ -358,6 +358,28 @@ def cmd_compose(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_acl(args: argparse.Namespace) -> int:
+    """Write a router config with users and access control, and one client config per process."""
+    from orchestrator import acl
+    from plant.grid import load_grid
+
+    g = load_grid(args.grid)
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    creds = acl.credentials(g)
+    dictionary = out / "credentials.txt"
+    dictionary.write_text("".join(f"{u}:{p}\n" for u, p in creds.items()))
+    dictionary.chmod(0o600)
+    (out / "router.json5").write_text(acl.dumps(acl.router_config(g, args.listen, str(dictionary.resolve()))))
+    for user, password in creds.items():
+        path = out / f"{user}.json5"
+        path.write_text(acl.dumps(acl.client_config(user, password, args.connect)))
+        path.chmod(0o600)
+    print(f"wrote {out}/router.json5 (start it with: dvf router --zenoh-config {out}/router.json5) and "
+          f"{len(creds)} client configs (give each process --mode client --zenoh-config {out}/<id>.json5)")
+    return 0
+
+
 # ---- parser ------------------------------------------------------------------------------------
 
 
@@ -440,6 +462,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-steps", dest="eval_steps", type=int, default=60000, help="evaluation ticks (default 60000)")
     p.add_argument("--out", default="-", help="file to write (default: standard output)")
     p.set_defaults(func=cmd_compose)
+
+    p = sub.add_parser("acl", help="router and client zenoh configs: users, passwords, per-node access control")
+    p.add_argument("--grid", required=True, help="grid name or path")
+    p.add_argument("--out-dir", dest="out_dir", required=True, help="directory for the configs (keep it private)")
+    p.add_argument("--listen", default="tcp/0.0.0.0:7447", help="router endpoint (default tcp/0.0.0.0:7447)")
+    p.add_argument("--connect", default="tcp/router:7447", help="endpoint clients connect to (default tcp/router:7447)")
+    p.set_defaults(func=cmd_acl)
 
     p = sub.add_parser("grid", help="validate and describe a grid")
     p.add_argument("--grid", required=True, help="grid name or path")

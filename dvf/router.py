@@ -11,10 +11,11 @@ from dvf.transport import TransportConfig, open_session
 def main(tc: TransportConfig) -> int:
     """Route for the clients of a grid until SIGTERM/SIGINT; returns an exit code."""
     install_signal_handlers()
-    session = open_session(TransportConfig(mode="router", listen=tc.listen or ("tcp/0.0.0.0:7447",),
-                                           connect=tc.connect, lease_ms=tc.lease_ms,
+    # A config file (TLS, users, ACL) brings its own endpoints; otherwise listen on 7447.
+    listen = tc.listen or (() if tc.config_file else ("tcp/0.0.0.0:7447",))
+    session = open_session(TransportConfig(mode="router", listen=listen, connect=tc.connect, lease_ms=tc.lease_ms,
                                            config_file=tc.config_file))
-    print(f"dvf router: routing on {', '.join(tc.listen or ('tcp/0.0.0.0:7447',))}", flush=True)
+    print(f"dvf router: routing ({', '.join(listen) or tc.config_file})", flush=True)
     try:
         threading.Event().wait()
     except Stop:

@@ -69,3 +69,105 @@ def test_a_grid_runs_through_a_router_as_clients(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     cost, _ = engine_run("B", "dreward", ExperimentConfig(protocol=ProtocolConfig(learn_steps=900, eval_steps=300)))
     assert summary["runs"][0]["cost_series_sha256"] == cost_sha256(cost)
+
+
+def _wait_port(endpoint: str, timeout: float = 20.0) -> None:
+    import socket
+    import time
+
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise AssertionError(f"nothing listens on {endpoint}")
+
+
+def test_access_control_keeps_each_node_to_its_own_keys(tmp_path):
+    import queue
+    import time
+
+    import zenoh
+
+    ep = free_tcp_endpoint()
+    p = subprocess.run([*DVF, "acl", "--grid", "B", "--out-dir", str(tmp_path), "--listen", ep, "--connect", ep],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    router = zenoh.open(zenoh.Config.from_file(str(tmp_path / "router.json5")))
+    users = ("plant", "D0", "D1", "D2")
+    sessions = {u: zenoh.open(zenoh.Config.from_file(str(tmp_path / f"{u}.json5"))) for u in users}
+    got = {k: queue.SimpleQueue() for k in ("nb1", "obs1", "obs2", "req")}
+    subs = [sessions["D0"].declare_subscriber("dvf/r/nb/D1", lambda s: got["nb1"].put(s.payload.to_bytes())),
+            sessions["D1"].declare_subscriber("dvf/r/obs/D1", lambda s: got["obs1"].put(s.payload.to_bytes())),
+            sessions["D1"].declare_subscriber("dvf/r/obs/D2", lambda s: got["obs2"].put(s.payload.to_bytes())),
+            sessions["plant"].declare_subscriber("dvf/r/req/*", lambda s: got["req"].put(s.payload.to_bytes()))]
+    try:
+        deadline = time.monotonic() + 20
+        while got["obs1"].empty() and time.monotonic() < deadline:  # until the allowed path works
+            sessions["plant"].put("dvf/r/obs/D1", b"mine")
+            time.sleep(0.05)
+        for _ in range(5):
+            sessions["D1"].put("dvf/r/nb/D1", b"real")
+            sessions["D2"].put("dvf/r/nb/D1", b"forged")  # D2 posing as D1
+            sessions["plant"].put("dvf/r/obs/D2", b"not yours")
+            sessions["D1"].put("dvf/r/req/D1", b"real")
+            sessions["D2"].put("dvf/r/req/D1", b"forged")
+        time.sleep(0.5)  # let any leak arrive (nothing else can signal "no message")
+
+        def drain(q):
+            out = []
+            while not q.empty():
+                out.append(q.get())
+            return out
+
+        assert drain(got["nb1"]) == [b"real"] * 5
+        assert drain(got["req"]) == [b"real"] * 5
+        assert drain(got["obs2"]) == []
+    finally:
+        for s in subs:
+            s.undeclare()
+        for s in [*sessions.values(), router]:
+            s.close()
+
+
+@pytest.mark.timeout(240)
+def test_a_grid_runs_through_a_router_with_access_control(tmp_path):
+    ep = free_tcp_endpoint()
+    cfg = tmp_path / "zenoh"
+    assert subprocess.run([*DVF, "acl", "--grid", "B", "--out-dir", str(cfg), "--listen", ep, "--connect", ep],
+                          capture_output=True, timeout=60, cwd=ROOT).returncode == 0
+    run = ["--grid", "B", "--algorithm", "dvf", "--learn-steps", "600", "--eval-steps", "200", "--run-id", "acl"]
+    procs = [subprocess.Popen([*DVF, "router", "--zenoh-config", str(cfg / "router.json5")], cwd=ROOT,
+                              stdout=subprocess.DEVNULL)]
+    try:
+        _wait_port(ep)
+        as_client = lambda u: ["--mode", "client", "--zenoh-config", str(cfg / f"{u}.json5")]  # noqa: E731
+        procs.append(subprocess.Popen([*DVF, "orchestrator", *run, *as_client("orchestrator"), "--out",
+                                       str(tmp_path / "out"), "--quiet"], cwd=ROOT))
+        procs.append(subprocess.Popen([*DVF, "plant", *run, *as_client("plant")], cwd=ROOT))
+        for d in ("D0", "D1", "D2", "D3"):
+            procs.append(subprocess.Popen([*DVF, "node", "--id", d, *run, *as_client(d)], cwd=ROOT))
+        assert procs[1].wait(timeout=200) == 0
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    cost, _ = engine_run("B", "dvf", ExperimentConfig(protocol=ProtocolConfig(learn_steps=600, eval_steps=200)))
+    assert summary["runs"][0]["cost_series_sha256"] == cost_sha256(cost)
+
+
+@pytest.mark.parametrize("name", ["peer", "client", "router"])
+def test_shipped_zenoh_configs_load(name):
+    import zenoh
+
+    conf = zenoh.Config.from_file(str(ROOT / "configs" / "zenoh" / f"{name}.json5"))
+    assert name in conf.get_json("mode")

@@ -1,0 +1,93 @@
+"""Per-process access control behind a router: publish only on your own keys, read only your role's."""
+
+from __future__ import annotations
+
+import json
+import secrets
+
+from plant.grid import Grid
+
+SUB = ["declare_subscriber"]
+LIVE_IN = ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+
+
+def _rule(rid: str, flows: list[str], messages: list[str], keys: list[str]) -> dict:
+    return {"id": rid, "permission": "allow", "flows": flows, "messages": messages, "key_exprs": keys}
+
+
+def role_rules(grid: Grid) -> dict[str, list[dict]]:
+    """User name -> the allow rules of that process (run ids are wildcards: `dvf/*/...`).
+
+    Each `*-decl` rule lets the router tell a client about every subscription under dvf/**: a
+    client publisher sends only where it knows of a matching subscriber, and those (`req/*`,
+    `log/**`) are broader than the client's own keys. It reveals interest, never data.
+    """
+    r = "dvf/*"
+    common = [
+        _rule("live", ["ingress", "egress"], LIVE_IN + ["reply"], [f"{r}/alive/**"]),
+        _rule("ctl-in", ["egress"], ["put"], [f"{r}/ctl"]),
+    ]
+    out: dict[str, list[dict]] = {}
+    for i, d in enumerate(grid.distributors):
+        nbrs = [grid.distributors[j] for j in grid.neighbours[i]]
+        reads = [f"{r}/obs/{d}", f"{r}/ctl", f"{r}/reward", *(f"{r}/nb/{n}" for n in nbrs)]
+        out[d] = [
+            _rule(f"{d}-pub", ["ingress"], ["put"], [f"{r}/req/{d}", f"{r}/nb/{d}", f"{r}/log/node/{d}"]),
+            _rule(f"{d}-sub", ["ingress"], SUB, reads),
+            _rule(f"{d}-rx", ["egress"], ["put"], reads),
+            _rule(f"{d}-decl", ["egress"], SUB, [f"{r}/**"]),
+            *common,
+        ]
+    out["plant"] = [
+        _rule("plant-pub", ["ingress"], ["put"], [f"{r}/obs/*", f"{r}/reward", f"{r}/cost", f"{r}/log/plant/plant"]),
+        _rule("plant-sub", ["ingress"], SUB, [f"{r}/req/*", f"{r}/ctl"]),
+        _rule("plant-rx", ["egress"], ["put"], [f"{r}/req/*", f"{r}/ctl"]),
+        _rule("plant-decl", ["egress"], SUB, [f"{r}/**"]),
+        *common,
+    ]
+    out["orchestrator"] = [
+        _rule("orch-pub", ["ingress"], ["put"], [f"{r}/ctl", f"{r}/log/orchestrator/orchestrator"]),
+        _rule("orch-sub", ["ingress"], SUB, [f"{r}/cost", f"{r}/log/**"]),
+        _rule("orch-rx", ["egress"], ["put"], [f"{r}/cost", f"{r}/log/**"]),
+        _rule("orch-decl", ["egress"], SUB, [f"{r}/**"]),
+        *common,
+    ]
+    return out
+
+
+def router_config(grid: Grid, listen: str, dictionary_file: str) -> dict:
+    """A router config document: user-password authentication plus per-user allow-only ACL."""
+    rules, subjects, policies = [], [], []
+    for user, rs in role_rules(grid).items():
+        ids = []
+        for rule in rs:
+            rule = {**rule, "id": f"{user}:{rule['id']}"}
+            rules.append(rule)
+            ids.append(rule["id"])
+        subjects.append({"id": f"user:{user}", "usernames": [user]})
+        policies.append({"rules": ids, "subjects": [f"user:{user}"]})
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [listen]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"user": "router", "password": secrets.token_hex(8),
+                                          "dictionary_file": dictionary_file}}},
+        "access_control": {"enabled": True, "default_permission": "deny", "rules": rules,
+                           "subjects": subjects, "policies": policies},
+    }
+
+
+def credentials(grid: Grid) -> dict[str, str]:
+    """A fresh password for every process of a grid (user -> password)."""
+    return {u: secrets.token_urlsafe(12) for u in ["orchestrator", "plant", *grid.distributors]}
+
+
+def client_config(user: str, password: str, connect: str) -> dict:
+    """The client config of one process."""
+    return {"mode": "client", "connect": {"endpoints": [connect]}, "scouting": {"multicast": {"enabled": False}},
+            "transport": {"auth": {"usrpwd": {"user": user, "password": password}}}}
+
+
+def dumps(doc: dict) -> str:
+    """JSON (valid JSON5) text of a config document."""
+    return json.dumps(doc, indent=2) + "\n"
