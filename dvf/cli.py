@@ -380,6 +380,18 @@ def cmd_acl(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_watch(args: argparse.Namespace) -> int:
+    """A live view of a running grid; subscribes only."""
+    from dvf.wire import Keys, WireError
+    from orchestrator.watch import main as watch_main
+
+    try:
+        Keys(args.run_id)
+    except WireError as e:
+        raise UserError(f"--run-id: {e}") from None
+    return watch_main(_transport(args), args.run_id, args.seconds)
+
+
 # ---- parser ------------------------------------------------------------------------------------
 
 
@@ -462,6 +474,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-steps", dest="eval_steps", type=int, default=60000, help="evaluation ticks (default 60000)")
     p.add_argument("--out", default="-", help="file to write (default: standard output)")
     p.set_defaults(func=cmd_compose)
+
+    p = sub.add_parser("watch", help="a live terminal view of a running grid (subscribes only)")
+    p.add_argument("--run-id", dest="run_id", required=True, help="the run to watch, e.g. B-dvf-s0-t0")
+    p.add_argument("--seconds", type=float, help="stop after this many seconds (default: until Ctrl-C)")
+    _add_transport(p, mode="client")
+    p.set_defaults(func=cmd_watch)
 
     p = sub.add_parser("acl", help="router and client zenoh configs: users, passwords, per-node access control")
     p.add_argument("--grid", required=True, help="grid name or path")

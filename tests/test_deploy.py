@@ -171,3 +171,32 @@ def test_shipped_zenoh_configs_load(name):
 
     conf = zenoh.Config.from_file(str(ROOT / "configs" / "zenoh" / f"{name}.json5"))
     assert name in conf.get_json("mode")
+
+
+@pytest.mark.timeout(120)
+def test_dvf_watch_shows_a_running_grid(tmp_path):
+    import os
+    import signal
+    import time
+
+    up = subprocess.Popen([*DVF, "up", "--grid", "B", "--learn-steps", "20000", "--eval-steps", "0", "--out",
+                           str(tmp_path)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                          start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (tmp_path / "events.jsonl").exists() or '"cost"' not in (tmp_path / "events.jsonl").read_text():
+            assert time.monotonic() < deadline, "run did not start"
+            time.sleep(0.1)
+        orch = next(r for r in json.loads((tmp_path / "pids.json").read_text()) if r["role"] == "orchestrator")
+        ep = orch["argv"][orch["argv"].index("--listen") + 1]
+        p = subprocess.run([*DVF, "watch", "--run-id", "B-dvf-s0-t0", "--mode", "peer", "--connect", ep,
+                            "--seconds", "3"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert p.returncode == 0, p.stderr
+        last = p.stdout.strip().split("run B-dvf-s0-t0")[-1]
+        assert "ticks/s" in last and "node/D2" in last and "plant/plant" in last and "V =" in last
+    finally:
+        os.killpg(up.pid, signal.SIGINT)
+        try:
+            up.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(up.pid, signal.SIGKILL)
