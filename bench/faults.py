@@ -26,8 +26,12 @@ sys.path.insert(0, str(ROOT))
 
 
 def events(out: Path) -> list[dict]:
-    p = out / "events.jsonl"
-    return [json.loads(x) for x in p.read_text().splitlines() if x.strip()] if p.exists() else []
+    """The events written so far; a last line still being written is left for the next read."""
+    if not (out / "events.jsonl").exists():
+        return []
+    text = (out / "events.jsonl").read_text()
+    lines = text.split("\n")
+    return [json.loads(x) for x in (lines if text.endswith("\n") else lines[:-1]) if x.strip()]
 
 
 def last_tick(out: Path) -> int:

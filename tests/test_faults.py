@@ -26,10 +26,13 @@ DVF = [sys.executable, "-m", "dvf.cli"]
 
 
 def events(out: Path) -> list[dict]:
+    """The events written so far; a last line still being written is left for the next read."""
     p = out / "events.jsonl"
     if not p.exists():
         return []
-    return [json.loads(x) for x in p.read_text().splitlines() if x.strip()]
+    text = p.read_text()
+    lines = text.split("\n")
+    return [json.loads(x) for x in (lines if text.endswith("\n") else lines[:-1]) if x.strip()]
 
 
 def last_tick(out: Path) -> int:
