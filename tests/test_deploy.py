@@ -19,6 +19,18 @@ from tests.test_distributed import ROOT, engine_run
 DVF = [sys.executable, "-m", "dvf.cli"]
 
 
+def stop_all(procs: list[subprocess.Popen]) -> None:
+    """SIGTERM whatever still runs (a clean zenoh close), then SIGKILL what ignores it."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
 def test_dvf_compose_reproduces_the_checked_in_file():
     assert compose_yaml("B") == (ROOT / "docker-compose.yml").read_text()
 
@@ -58,14 +70,7 @@ def test_a_grid_runs_through_a_router_as_clients(tmp_path):
         for p in procs[2:]:
             assert p.wait(timeout=30) == 0
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all(procs)
     summary = json.loads((tmp_path / "summary.json").read_text())
     cost, _ = engine_run("B", "dreward", ExperimentConfig(protocol=ProtocolConfig(learn_steps=900, eval_steps=300)))
     assert summary["runs"][0]["cost_series_sha256"] == cost_sha256(cost)
@@ -152,14 +157,7 @@ def test_a_grid_runs_through_a_router_with_access_control(tmp_path):
             procs.append(subprocess.Popen([*DVF, "node", "--id", d, *run, *as_client(d)], cwd=ROOT))
         assert procs[1].wait(timeout=200) == 0
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all(procs)
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     cost, _ = engine_run("B", "dvf", ExperimentConfig(protocol=ProtocolConfig(learn_steps=600, eval_steps=200)))
     assert summary["runs"][0]["cost_series_sha256"] == cost_sha256(cost)
