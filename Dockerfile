@@ -1,18 +1,24 @@
 # dvf image: the project installed from this checkout, run as a non-root user.
-# BASE defaults to the slim official Python image; tests build on a local Debian base instead
-# (no registry is reachable there): docker build --build-arg BASE=dvf-base:local .
+# BASE defaults to the slim official Python image (pip then fetches from PyPI). Where no registry
+# or PyPI is reachable from a build, deploy/build-images.sh makes a Debian base with debootstrap
+# and fills wheelhouse/ on the host, and the image installs from those wheels only.
 ARG BASE=python:3.11-slim
 FROM ${BASE}
 RUN useradd --create-home --uid 10001 dvf && mkdir -p /runs && chown dvf /runs
 WORKDIR /opt/dvf
+COPY wheelhouse/ ./wheelhouse/
 COPY pyproject.toml README.md ./
 COPY dvf ./dvf
 COPY plant ./plant
 COPY node_agent ./node_agent
 COPY orchestrator ./orchestrator
 COPY configs ./configs
-RUN python3 -m pip install --no-cache-dir . && python3 -c "import dvf, zenoh"
-ENV DVF_CONFIG_DIR=/opt/dvf/configs
+# A venv: Debian's python3 refuses system-wide pip installs (PEP 668); the slim image does not care.
+RUN python3 -m venv /opt/venv \
+ && if ls wheelhouse/dvf-*.whl >/dev/null 2>&1; then \
+      /opt/venv/bin/pip install --no-cache-dir --no-index --find-links wheelhouse dvf; \
+    else /opt/venv/bin/pip install --no-cache-dir .; fi \
+ && /opt/venv/bin/python -c "import dvf, zenoh" && rm -rf wheelhouse
+ENV PATH=/opt/venv/bin:$PATH DVF_CONFIG_DIR=/opt/dvf/configs
 USER dvf
-ENTRYPOINT []
 CMD ["dvf", "--help"]
