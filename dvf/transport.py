@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import secrets
 import socket
 import time
 from dataclasses import dataclass, field
@@ -77,7 +78,23 @@ def open_session(tc: TransportConfig) -> zenoh.Session:
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
-    """A tcp endpoint on a port that is free now (the kernel picks it)."""
+    """A tcp endpoint on a port that is free now, chosen below the kernel's ephemeral range.
+
+    A port the kernel hands out for bind(0) can be taken again by any outgoing connection or
+    `:0` listener before our process binds it; ports below the ephemeral range never are.
+    """
+    try:
+        low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        low = 32768
+    for _ in range(64):
+        port = 10000 + secrets.randbelow(max(1, low - 10000))
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+            return f"tcp/{host}:{port}"
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return f"tcp/{host}:{s.getsockname()[1]}"
