@@ -47,6 +47,7 @@ class Node:
         self.need_r, self.need_v = needs_neighbours(rc.algorithm)
         self.n_states = int(g.n_states[i])
         self.outages = topology.for_grid(g, rc.experiment.outages)
+        self._linked_at: tuple[int | None, set[str]] = (None, set())
         self.alive: dict[str, set[str]] = {}
         self.member_from: dict[str, int] = {}  # neighbour -> first tick it takes part in
         self.obs: dict[int, wire.Obs] = {}
@@ -168,10 +169,14 @@ class Node:
 
     def _linked(self, tick: int) -> set[str]:
         """Neighbours joined to this node by a line in service at `tick` (scheduled outages)."""
-        if not self.outages:
-            return set(self.neighbours)
-        row = topology.adjacency(self.grid, topology.in_service(self.grid, self.outages, tick))[self.i]
-        return {self.grid.distributors[j] for j in np.flatnonzero(row)}
+        # Asked on every inbox item while waiting, so keep the answer of the last tick asked.
+        if self._linked_at[0] != tick:
+            linked = set(self.neighbours)
+            if self.outages:
+                row = topology.adjacency(self.grid, topology.in_service(self.grid, self.outages, tick))[self.i]
+                linked = {self.grid.distributors[j] for j in np.flatnonzero(row)}
+            self._linked_at = (tick, linked)
+        return self._linked_at[1]
 
     def _expected(self, t: int) -> list[str]:
         """Neighbours whose terms for the update at tick t are awaited: linked, live, joined by then."""

@@ -150,9 +150,9 @@ class Plant:
         self.svc.log(tick, "restore", checkpoint_tick=tick)
         return tick
 
-    def _publish_obs(self, tick: int, s_next: np.ndarray, s_act: np.ndarray | None, r: np.ndarray | None,
-                     final: bool, v_bus: np.ndarray, level: np.ndarray) -> None:
-        # What a restarted plant needs to publish this tick again and carry on from it.
+    def _snapshot(self, tick: int, s_next: np.ndarray, s_act: np.ndarray | None, r: np.ndarray | None,
+                  final: bool, v_bus: np.ndarray, level: np.ndarray) -> None:
+        """Keep what a restarted plant needs to publish this tick again and carry on from it."""
         self.snap = (tick, {
             "sim_level": self.sim.level.copy(), "sim_v_bus": self.sim.v_bus.copy(),
             "sim_line_state": self.sim.line_state.copy(), "s_next": np.asarray(s_next).copy(),
@@ -160,6 +160,11 @@ class Plant:
             "r": np.zeros((1, self.grid.n_dist)) if r is None else r.copy(),
             "v_bus": v_bus.copy(), "level": level.copy()},
             {"no_act": s_act is None, "no_reward": r is None, "final": bool(final)})
+
+    def _publish_obs(self, tick: int, s_next: np.ndarray, s_act: np.ndarray | None, r: np.ndarray | None,
+                     final: bool, v_bus: np.ndarray, level: np.ndarray) -> None:
+        if self.ckpt is not None:  # only a checkpointing plant needs the snapshot
+            self._snapshot(tick, s_next, s_act, r, final, v_bus, level)
         vw = self.sim.views
         run = self.keys.run
         self.tick_expected = {n for n in self.expected if self.alive.get(n)}
