@@ -15,48 +15,57 @@ x-dvf: &dvf
     - runs:/runs
   environment:
     PYTHONUNBUFFERED: "1"
+  healthcheck:
+    test: ["CMD", "python", "-m", "dvf.health", "/tmp/dvf.health"]
+    interval: 5s
+    timeout: 5s
+    retries: 3
+    start_period: 60s
 
 services:
   router:
-    <<: *dvf
+    image: eclipse/zenoh:1.10.2
+    init: true
     restart: unless-stopped
-    command: ["dvf", "router", "--listen", "tcp/0.0.0.0:7447"]
+    volumes:
+      - ./configs/zenoh/router.json5:/cfg/router.json5:ro
+    command: ["-c", "/cfg/router.json5"]
   orchestrator:
     <<: *dvf
     restart: on-failure
     depends_on:
       - router
-    command: ["dvf", "orchestrator", "--grid", "B", "--algorithm", "dvf", "--learn-steps", "60000", "--eval-steps", "60000", "--run-id", "B-dvf-s0-t0", "--mode", "client", "--connect", "tcp/router:7447", "--connect-timeout", "60", "--checkpoint-dir", "/runs/B/checkpoints", "--checkpoint-every", "1000", "--out", "/runs/B", "--quiet"]
+    command: ["dvf", "orchestrator", "--grid", "B", "--algorithm", "dvf", "--learn-steps", "60000", "--eval-steps", "60000", "--run-id", "B-dvf-s0-t0", "--mode", "client", "--connect", "tcp/router:7447", "--connect-timeout", "60", "--checkpoint-dir", "/runs/B/checkpoints", "--checkpoint-every", "1000", "--health-file", "/tmp/dvf.health", "--out", "/runs/B", "--quiet"]
   plant:
     <<: *dvf
     restart: on-failure
     depends_on:
       - router
-    command: ["dvf", "plant", "--grid", "B", "--algorithm", "dvf", "--learn-steps", "60000", "--eval-steps", "60000", "--run-id", "B-dvf-s0-t0", "--mode", "client", "--connect", "tcp/router:7447", "--connect-timeout", "60", "--checkpoint-dir", "/runs/B/checkpoints", "--checkpoint-every", "1000"]
+    command: ["dvf", "plant", "--grid", "B", "--algorithm", "dvf", "--learn-steps", "60000", "--eval-steps", "60000", "--run-id", "B-dvf-s0-t0", "--mode", "client", "--connect", "tcp/router:7447", "--connect-timeout", "60", "--checkpoint-dir", "/runs/B/checkpoints", "--checkpoint-every", "1000", "--health-file", "/tmp/dvf.health"]
   node-d0:
     <<: *dvf
     restart: on-failure
     depends_on:
       - router
-    command: ["dvf", "node", "--id", "D0", "--grid", "B", "--algorithm", "dvf", "--learn-steps", "60000", "--eval-steps", "60000", "--run-id", "B-dvf-s0-t0", "--mode", "client", "--connect", "tcp/router:7447", "--connect-timeout", "60", "--checkpoint-dir", "/runs/B/checkpoints", "--checkpoint-every", "1000"]
+    command: ["dvf", "node", "--id", "D0", "--grid", "B", "--algorithm", "dvf", "--learn-steps", "60000", "--eval-steps", "60000", "--run-id", "B-dvf-s0-t0", "--mode", "client", "--connect", "tcp/router:7447", "--connect-timeout", "60", "--checkpoint-dir", "/runs/B/checkpoints", "--checkpoint-every", "1000", "--health-file", "/tmp/dvf.health"]
   node-d1:
     <<: *dvf
     restart: on-failure
     depends_on:
       - router
-    command: ["dvf", "node", "--id", "D1", "--grid", "B", "--algorithm", "dvf", "--learn-steps", "60000", "--eval-steps", "60000", "--run-id", "B-dvf-s0-t0", "--mode", "client", "--connect", "tcp/router:7447", "--connect-timeout", "60", "--checkpoint-dir", "/runs/B/checkpoints", "--checkpoint-every", "1000"]
+    command: ["dvf", "node", "--id", "D1", "--grid", "B", "--algorithm", "dvf", "--learn-steps", "60000", "--eval-steps", "60000", "--run-id", "B-dvf-s0-t0", "--mode", "client", "--connect", "tcp/router:7447", "--connect-timeout", "60", "--checkpoint-dir", "/runs/B/checkpoints", "--checkpoint-every", "1000", "--health-file", "/tmp/dvf.health"]
   node-d2:
     <<: *dvf
     restart: on-failure
     depends_on:
       - router
-    command: ["dvf", "node", "--id", "D2", "--grid", "B", "--algorithm", "dvf", "--learn-steps", "60000", "--eval-steps", "60000", "--run-id", "B-dvf-s0-t0", "--mode", "client", "--connect", "tcp/router:7447", "--connect-timeout", "60", "--checkpoint-dir", "/runs/B/checkpoints", "--checkpoint-every", "1000"]
+    command: ["dvf", "node", "--id", "D2", "--grid", "B", "--algorithm", "dvf", "--learn-steps", "60000", "--eval-steps", "60000", "--run-id", "B-dvf-s0-t0", "--mode", "client", "--connect", "tcp/router:7447", "--connect-timeout", "60", "--checkpoint-dir", "/runs/B/checkpoints", "--checkpoint-every", "1000", "--health-file", "/tmp/dvf.health"]
   node-d3:
     <<: *dvf
     restart: on-failure
     depends_on:
       - router
-    command: ["dvf", "node", "--id", "D3", "--grid", "B", "--algorithm", "dvf", "--learn-steps", "60000", "--eval-steps", "60000", "--run-id", "B-dvf-s0-t0", "--mode", "client", "--connect", "tcp/router:7447", "--connect-timeout", "60", "--checkpoint-dir", "/runs/B/checkpoints", "--checkpoint-every", "1000"]
+    command: ["dvf", "node", "--id", "D3", "--grid", "B", "--algorithm", "dvf", "--learn-steps", "60000", "--eval-steps", "60000", "--run-id", "B-dvf-s0-t0", "--mode", "client", "--connect", "tcp/router:7447", "--connect-timeout", "60", "--checkpoint-dir", "/runs/B/checkpoints", "--checkpoint-every", "1000", "--health-file", "/tmp/dvf.health"]
 
 volumes:
   runs: {}

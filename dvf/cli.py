@@ -222,6 +222,8 @@ def _add_transport(p: argparse.ArgumentParser, mode: str = "peer") -> None:
     p.add_argument("--connect-timeout", dest="connect_timeout", type=float, default=10.0,
                    help="seconds to wait for a --connect endpoint to answer (default 10)")
     p.add_argument("--zenoh-config", dest="zenoh_config", help="zenoh JSON5 file applied first (TLS, ACL, users)")
+    p.add_argument("--health-file", dest="health_file", metavar="PATH",
+                   help="touch PATH every second while connected (for `python -m dvf.health PATH`)")
 
 
 def _run_config(args: argparse.Namespace):
@@ -256,7 +258,7 @@ def _transport(args: argparse.Namespace):
 
     return TransportConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect),
                            lease_ms=args.lease_ms, connect_timeout_s=args.connect_timeout,
-                           config_file=args.zenoh_config)
+                           config_file=args.zenoh_config, health_file=args.health_file)
 
 
 def _common_argv(args: argparse.Namespace) -> list[str]:
@@ -346,10 +348,20 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_compose(args: argparse.Namespace) -> int:
-    """Write the docker-compose file of a grid."""
-    from orchestrator.compose import compose_yaml
+    """Write the docker-compose file of a grid, or the override that runs `dvf router` instead of zenohd."""
+    from orchestrator.compose import compose_yaml, router_override_yaml
 
-    text = compose_yaml(args.grid, args.algorithm, args.learn_steps, args.eval_steps)
+    if args.router_override:
+        text = router_override_yaml()
+    elif not args.grid:
+        raise UserError("compose needs --grid NAME (or --router-override for the router override file)")
+    else:
+        for flag, n in (("--learn-steps", args.learn_steps), ("--eval-steps", args.eval_steps),
+                        ("--checkpoint-every", args.checkpoint_every)):
+            if n < 1:
+                raise UserError(f"{flag} must be >= 1, got {n}")
+        text = compose_yaml(args.grid, args.algorithm, args.learn_steps, args.eval_steps, router=args.router,
+                            checkpoint_every=args.checkpoint_every)
     if args.out == "-":
         sys.stdout.write(text)
     else:
@@ -364,19 +376,43 @@ def cmd_acl(args: argparse.Namespace) -> int:
     from plant.grid import load_grid
 
     g = load_grid(args.grid)
+    tls_dir = Path(args.tls_dir).resolve() if args.tls_dir else None
+    connect = args.connect or ("tls/router:7447" if tls_dir else "tcp/router:7447")
+    if args.listen.startswith("tls/") and tls_dir is None:
+        raise UserError(f"--listen {args.listen} needs --tls-dir DIR with the certificates "
+                        f"(make them with: deploy/gen-certs.sh DIR)")
+    if tls_dir is not None:
+        for flag, ep in (("--listen", args.listen), ("--connect", connect)):
+            if not ep.startswith("tls/"):
+                raise UserError(f"{flag} {ep}: with --tls-dir use a tls/ endpoint, e.g. tls/{ep.split('/', 1)[-1]}")
+        # Check every file before writing any, so a failed call leaves no half-made config behind.
+        names = acl.tls_names(g)
+        missing = [p for p in [tls_dir / "ca.pem", *(tls_dir / f"{n}.{e}" for n in names for e in ("pem", "key"))]
+                   if not p.is_file()]
+        if missing:
+            force = "--force " if (tls_dir / "ca.pem").exists() else ""  # the script keeps an existing CA
+            raise UserError(f"{missing[0]} is missing ({len(missing)} certificate files in all); make them with: "
+                            f"deploy/gen-certs.sh {force}{args.tls_dir} {' '.join(names)}")
+
+    def tls(name: str, side) -> dict | None:
+        # Absolute paths, like the dictionary file's: processes may start from any directory.
+        return side(*(str(tls_dir / f) for f in ("ca.pem", f"{name}.pem", f"{name}.key"))) if tls_dir else None
+
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     creds = acl.credentials(g)
     dictionary = out / "credentials.txt"
     dictionary.write_text("".join(f"{u}:{p}\n" for u, p in creds.items()))
     dictionary.chmod(0o600)
-    (out / "router.json5").write_text(acl.dumps(acl.router_config(g, args.listen, str(dictionary.resolve()))))
+    (out / "router.json5").write_text(acl.dumps(acl.router_config(g, args.listen, str(dictionary.resolve()),
+                                                                  tls("router", acl.tls_listen))))
     for user, password in creds.items():
         path = out / f"{user}.json5"
-        path.write_text(acl.dumps(acl.client_config(user, password, args.connect)))
+        path.write_text(acl.dumps(acl.client_config(user, password, connect, tls(user, acl.tls_connect))))
         path.chmod(0o600)
     print(f"wrote {out}/router.json5 (start it with: dvf router --zenoh-config {out}/router.json5) and "
-          f"{len(creds)} client configs (give each process --mode client --zenoh-config {out}/<id>.json5)")
+          f"{len(creds)} client configs (give each process --mode client --zenoh-config {out}/<id>.json5)"
+          + (f"; mutual TLS with the certificates in {tls_dir}" if tls_dir else ""))
     return 0
 
 
@@ -468,7 +504,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("compose", help="write the docker-compose file of a grid")
-    p.add_argument("--grid", required=True, help="grid name or path")
+    p.add_argument("--grid", help="grid name or path")
+    p.add_argument("--router", default="zenohd", choices=("zenohd", "dvf"),
+                   help="router service: the official eclipse/zenoh image (default) or `dvf router` from our image")
+    p.add_argument("--router-override", dest="router_override", action="store_true",
+                   help="write instead the override file that swaps zenohd for `dvf router`")
+    p.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=1000,
+                   help="ticks between checkpoints of every process (default 1000)")
     p.add_argument("--algorithm", default="dvf", help="global, local, dreward or dvf (default dvf)")
     p.add_argument("--learn-steps", dest="learn_steps", type=int, default=60000, help="learning ticks (default 60000)")
     p.add_argument("--eval-steps", dest="eval_steps", type=int, default=60000, help="evaluation ticks (default 60000)")
@@ -485,7 +527,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", required=True, help="grid name or path")
     p.add_argument("--out-dir", dest="out_dir", required=True, help="directory for the configs (keep it private)")
     p.add_argument("--listen", default="tcp/0.0.0.0:7447", help="router endpoint (default tcp/0.0.0.0:7447)")
-    p.add_argument("--connect", default="tcp/router:7447", help="endpoint clients connect to (default tcp/router:7447)")
+    p.add_argument("--connect", help="endpoint clients connect to (default tcp/router:7447, with --tls-dir "
+                   "tls/router:7447)")
+    p.add_argument("--tls-dir", dest="tls_dir", help="certificates from deploy/gen-certs.sh DIR: mutual TLS on top "
+                   "of users and ACL (needs --listen tls/HOST:PORT)")
     p.set_defaults(func=cmd_acl)
 
     p = sub.add_parser("grid", help="validate and describe a grid")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 
+from dvf.health import Heartbeat
 from dvf.service import Stop, install_signal_handlers
 from dvf.transport import TransportConfig, open_session
 
@@ -16,8 +17,11 @@ def main(tc: TransportConfig) -> int:
     session = open_session(TransportConfig(mode="router", listen=listen, connect=tc.connect, lease_ms=tc.lease_ms,
                                            config_file=tc.config_file))
     print(f"dvf router: routing ({', '.join(listen) or tc.config_file})", flush=True)
+    heartbeat, idle = Heartbeat(tc.health_file), threading.Event()
     try:
-        threading.Event().wait()
+        while True:
+            heartbeat.beat(True)  # a router is healthy while its session is open
+            idle.wait(heartbeat.every_s)
     except Stop:
         return 0
     finally:

@@ -15,7 +15,8 @@ from pathlib import Path
 import zenoh
 
 from dvf import wire
-from dvf.transport import TransportConfig, open_session
+from dvf.health import Heartbeat
+from dvf.transport import TransportConfig, connected, open_session
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,7 @@ class Service:
         self._entities: list = []
         self._pubs: dict[str, zenoh.Publisher] = {}
         self.bad: Counter[str] = Counter()  # dropped messages by reason
+        self.heartbeat = Heartbeat(tc.health_file)
 
     def __enter__(self) -> Service:
         self.session = open_session(self.tc)
@@ -101,6 +103,8 @@ class Service:
 
     def get(self, timeout: float) -> Item | None:
         """Next inbox item, or None after `timeout` seconds."""
+        if self.heartbeat.due():
+            self.heartbeat.beat(connected(self.session, self.tc.mode))
         try:
             return self._q.get(timeout=max(0.0, timeout))
         except queue.Empty:

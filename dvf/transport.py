@@ -27,6 +27,7 @@ class TransportConfig:
     connect_timeout_s: float = 10.0  # s; how long to wait for a connect endpoint to answer
     config_file: str | None = None  # a zenoh JSON5 config applied first (TLS, ACL, credentials)
     extra: tuple[tuple[str, str], ...] = field(default_factory=tuple)  # (key, JSON5 value) overrides
+    health_file: str | None = None  # a file touched every second while connected (container health checks)
 
 
 def zenoh_config(tc: TransportConfig) -> zenoh.Config:
@@ -75,6 +76,13 @@ def open_session(tc: TransportConfig) -> zenoh.Session:
                                      f"{tc.connect_timeout_s:g} s; start that process first or fix --connect")
             time.sleep(0.01)
     return session
+
+
+def connected(session: zenoh.Session, mode: str) -> bool:
+    """Whether a session can reach anyone: a client needs its router, a peer any peer or router."""
+    if mode == "router":
+        return True
+    return bool(session.info.routers_zid()) or (mode == "peer" and bool(session.info.peers_zid()))
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:

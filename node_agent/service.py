@@ -274,6 +274,8 @@ class Node:
             self.t = t + 1
             if every and self.t % every == 0:
                 self.save_checkpoint()
+                # What a restart must get back: a restore event repeats this digest.
+                svc.log(self.t, "checkpoint", q_sha256=self.q_sha256())
         svc.log(self.t, "bye", q_sha256=self.q_sha256(), updates=self.updates, partial_ticks=self.partial_ticks,
                 bad=dict(svc.bad), cpu_s=cpu_seconds(), main_thread_cpu_s=thread_cpu_seconds())
         return 0

@@ -1,4 +1,7 @@
-"""Per-process access control behind a router: publish only on your own keys, read only your role's."""
+"""Per-process access control behind a router: publish only on your own keys, read only your role's.
+
+Optionally over mutual TLS (certificates from deploy/gen-certs.sh).
+"""
 
 from __future__ import annotations
 
@@ -55,8 +58,13 @@ def role_rules(grid: Grid) -> dict[str, list[dict]]:
     return out
 
 
-def router_config(grid: Grid, listen: str, dictionary_file: str) -> dict:
-    """A router config document: user-password authentication plus per-user allow-only ACL."""
+def router_config(grid: Grid, listen: str, dictionary_file: str, tls: dict | None = None) -> dict:
+    """A router config document: user-password authentication plus per-user allow-only ACL.
+
+    With `tls` (from `tls_listen`) the router also requires a client certificate, and each ACL
+    subject needs both the user name and a certificate with that CN: a leaked password alone, or
+    one process's key alone, is not enough to act as that process.
+    """
     rules, subjects, policies = [], [], []
     for user, rs in role_rules(grid).items():
         ids = []
@@ -64,17 +72,37 @@ def router_config(grid: Grid, listen: str, dictionary_file: str) -> dict:
             rule = {**rule, "id": f"{user}:{rule['id']}"}
             rules.append(rule)
             ids.append(rule["id"])
-        subjects.append({"id": f"user:{user}", "usernames": [user]})
+        # zenoh ANDs the lists within one subject (a Cartesian product): name and cert must both match.
+        subject = {"id": f"user:{user}", "usernames": [user], **({"cert_common_names": [user]} if tls else {})}
+        subjects.append(subject)
         policies.append({"rules": ids, "subjects": [f"user:{user}"]})
+    transport: dict = {"auth": {"usrpwd": {"user": "router", "password": secrets.token_hex(8),
+                                           "dictionary_file": dictionary_file}}}
+    if tls:
+        transport["link"] = {"tls": tls}
     return {
         "mode": "router",
         "listen": {"endpoints": [listen]},
         "scouting": {"multicast": {"enabled": False}},
-        "transport": {"auth": {"usrpwd": {"user": "router", "password": secrets.token_hex(8),
-                                          "dictionary_file": dictionary_file}}},
+        "transport": transport,
         "access_control": {"enabled": True, "default_permission": "deny", "rules": rules,
                            "subjects": subjects, "policies": policies},
     }
+
+
+def tls_names(grid: Grid) -> list[str]:
+    """Every certificate a TLS deployment of grid needs (the router's and one per process)."""
+    return ["router", "orchestrator", "plant", *grid.distributors]
+
+
+def tls_listen(ca: str, cert: str, key: str) -> dict:
+    """The router's `transport/link/tls`: its certificate, and a client certificate required."""
+    return {"root_ca_certificate": ca, "listen_certificate": cert, "listen_private_key": key, "enable_mtls": True}
+
+
+def tls_connect(ca: str, cert: str, key: str) -> dict:
+    """A client's `transport/link/tls`: verify the router by the CA, and present its own certificate."""
+    return {"root_ca_certificate": ca, "connect_certificate": cert, "connect_private_key": key, "enable_mtls": True}
 
 
 def credentials(grid: Grid) -> dict[str, str]:
@@ -82,10 +110,13 @@ def credentials(grid: Grid) -> dict[str, str]:
     return {u: secrets.token_urlsafe(12) for u in ["orchestrator", "plant", *grid.distributors]}
 
 
-def client_config(user: str, password: str, connect: str) -> dict:
-    """The client config of one process."""
+def client_config(user: str, password: str, connect: str, tls: dict | None = None) -> dict:
+    """The client config of one process (`tls` from `tls_connect`)."""
+    transport: dict = {"auth": {"usrpwd": {"user": user, "password": password}}}
+    if tls:
+        transport["link"] = {"tls": tls}
     return {"mode": "client", "connect": {"endpoints": [connect]}, "scouting": {"multicast": {"enabled": False}},
-            "transport": {"auth": {"usrpwd": {"user": user, "password": password}}}}
+            "transport": transport}
 
 
 def dumps(doc: dict) -> str:

@@ -2,47 +2,90 @@
 
 from __future__ import annotations
 
+import json
+
 from plant.grid import load_grid
 
+ZENOHD_IMAGE = "eclipse/zenoh:1.10.2"  # the zenohd release that eclipse-zenoh 1.10.2 (our wire) speaks
+HEALTH_FILE = "/tmp/dvf.health"  # noqa: S108 - inside the container, private to it
+OVERRIDE_FILE = "docker-compose.dvf-router.yml"
+
 HEADER = """\
-# Written by `dvf compose --grid {grid}`; edit the generator, not this file.
+# Written by `dvf compose --grid {grid}{router_flag}`; edit the generator, not this file.
 # Every process is a Zenoh client of the router service (access control holds only through it).
 # Results, events and checkpoints land in the `runs` volume under /runs/{grid}.
 """
 
+OVERRIDE_HEADER = f"""\
+# Written by `dvf compose --router-override`; edit the generator, not this file.
+# The router from our own image (`dvf router`) instead of {ZENOHD_IMAGE}, for hosts that reach no
+# registry: docker-compose -f docker-compose.yml -f {OVERRIDE_FILE} up
+"""
+
+
+def _argv(argv: list[str]) -> str:
+    return "[" + ", ".join(json.dumps(a) for a in argv) + "]"
+
+
+def _healthcheck(indent: str) -> list[str]:
+    """A probe of the heartbeat file that every dvf process touches while connected."""
+    return [f"{indent}healthcheck:", f"{indent}  test: {_argv(['CMD', 'python', '-m', 'dvf.health', HEALTH_FILE])}",
+            f"{indent}  interval: 5s", f"{indent}  timeout: 5s", f"{indent}  retries: 3",
+            f"{indent}  start_period: 60s"]
+
+
+def _dvf_router_command() -> list[str]:
+    return ["dvf", "router", "--listen", "tcp/0.0.0.0:7447", "--health-file", HEALTH_FILE]
+
 
 def compose_yaml(grid: str, algorithm: str = "dvf", learn_steps: int = 60000, eval_steps: int = 60000,
-                 base: str = "python:3.11-slim") -> str:
-    """The compose file as text (hand-written YAML: no extra dependency, stable output)."""
+                 base: str = "python:3.11-slim", router: str = "zenohd", checkpoint_every: int = 1000) -> str:
+    """The compose file as text (hand-written YAML: no extra dependency, stable output).
+
+    router "zenohd" runs the official image with configs/zenoh/router.json5; "dvf" runs `dvf router`.
+    """
+    if router not in ("zenohd", "dvf"):
+        raise ValueError(f"router {router!r}: use zenohd or dvf")
     g = load_grid(grid)
     name = g.name
     run_id = f"{name}-{algorithm}-s0-t0"
     common = ["--grid", name, "--algorithm", algorithm, "--learn-steps", str(learn_steps), "--eval-steps",
               str(eval_steps), "--run-id", run_id, "--mode", "client", "--connect", "tcp/router:7447",
               "--connect-timeout", "60", "--checkpoint-dir", f"/runs/{name}/checkpoints", "--checkpoint-every",
-              "1000"]
+              str(checkpoint_every), "--health-file", HEALTH_FILE]
     services: list[tuple[str, list[str], str]] = [
-        ("router", ["dvf", "router", "--listen", "tcp/0.0.0.0:7447"], "unless-stopped"),
         ("orchestrator", ["dvf", "orchestrator", *common, "--out", f"/runs/{name}", "--quiet"], "on-failure"),
         ("plant", ["dvf", "plant", *common], "on-failure"),
     ]
     services += [(f"node-{d.lower()}", ["dvf", "node", "--id", d, *common], "on-failure") for d in g.distributors]
-    out = [HEADER.format(grid=name), 'version: "3.8"', "", "x-dvf: &dvf", "  image: dvf:latest", "  build:",
-           "    context: .", "    args:", f"      BASE: {base}", "  init: true", "  volumes:", "    - runs:/runs",
-           "  environment:", '    PYTHONUNBUFFERED: "1"', "", "services:"]
+    flag = " --router dvf" if router == "dvf" else ""
+    out = [HEADER.format(grid=name, router_flag=flag), 'version: "3.8"', "", "x-dvf: &dvf", "  image: dvf:latest",
+           "  build:", "    context: .", "    args:", f"      BASE: {base}", "  init: true", "  volumes:",
+           "    - runs:/runs", "  environment:", '    PYTHONUNBUFFERED: "1"', *_healthcheck("  "), "", "services:"]
+    if router == "dvf":
+        out += ["  router:", "    <<: *dvf", "    restart: unless-stopped",
+                f"    command: {_argv(_dvf_router_command())}"]
+    else:
+        out += ["  router:", f"    image: {ZENOHD_IMAGE}", "    init: true", "    restart: unless-stopped",
+                "    volumes:", "      - ./configs/zenoh/router.json5:/cfg/router.json5:ro",
+                f"    command: {_argv(['-c', '/cfg/router.json5'])}"]
     for svc, argv, restart in services:
-        out += [f"  {svc}:", "    <<: *dvf", f"    restart: {restart}"]
-        if svc != "router":
-            out += ["    depends_on:", "      - router"]
-        out.append("    command: [" + ", ".join(f'"{a}"' for a in argv) + "]")
+        out += [f"  {svc}:", "    <<: *dvf", f"    restart: {restart}", "    depends_on:", "      - router",
+                f"    command: {_argv(argv)}"]
     out += ["", "volumes:", "  runs: {}", ""]
+    return "\n".join(out)
+
+
+def router_override_yaml(base: str = "python:3.11-slim") -> str:
+    """An override file that swaps the zenohd router of compose_yaml for `dvf router` from our image."""
+    out = [OVERRIDE_HEADER, 'version: "3.8"', "", "services:", "  router:", "    image: dvf:latest", "    build:",
+           "      context: .", "      args:", f"        BASE: {base}", f"    command: {_argv(_dvf_router_command())}",
+           *_healthcheck("    "), ""]
     return "\n".join(out)
 
 
 def service_commands(text: str) -> dict[str, list[str]]:
     """Service name -> argv, read back from a compose file written by compose_yaml."""
-    import json
-
     cmds, current = {}, None
     for line in text.splitlines():
         if line.startswith("  ") and not line.startswith("   ") and line.strip().endswith(":"):

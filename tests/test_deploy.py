@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -11,7 +12,7 @@ import pytest
 
 from dvf.cli import build_parser
 from dvf.transport import free_tcp_endpoint
-from orchestrator.compose import compose_yaml, service_commands
+from orchestrator.compose import HEALTH_FILE, OVERRIDE_FILE, compose_yaml, router_override_yaml, service_commands
 from orchestrator.config import ExperimentConfig, ProtocolConfig
 from orchestrator.experiment import cost_sha256
 from tests.test_distributed import ROOT, engine_run
@@ -31,8 +32,9 @@ def stop_all(procs: list[subprocess.Popen]) -> None:
             p.kill()
 
 
-def test_dvf_compose_reproduces_the_checked_in_file():
+def test_dvf_compose_reproduces_the_checked_in_files():
     assert compose_yaml("B") == (ROOT / "docker-compose.yml").read_text()
+    assert router_override_yaml() == (ROOT / OVERRIDE_FILE).read_text()
 
 
 def test_every_service_command_is_accepted_by_the_cli():
@@ -40,18 +42,44 @@ def test_every_service_command_is_accepted_by_the_cli():
 
     cmds = service_commands((ROOT / "docker-compose.yml").read_text())
     assert {"router", "orchestrator", "plant", "node-d0", "node-d3"} <= set(cmds)
+    zenohd = cmds.pop("router")  # the official image's zenohd, with our router config mounted
+    assert zenohd == ["-c", "/cfg/router.json5"] and (ROOT / "configs" / "zenoh" / "router.json5").exists()
+    cmds["router"] = service_commands((ROOT / OVERRIDE_FILE).read_text())["router"]
     for name, argv in cmds.items():
         assert argv[0] == "dvf", name
         args = build_parser().parse_args(argv[1:])
         if args.command in ("orchestrator", "plant", "node"):
             cli._run_config(args)  # validates grid, algorithm, steps, run id
+        assert args.health_file == HEALTH_FILE, name  # what the health check probes
+
+
+def test_the_health_probe_follows_the_heartbeat(tmp_path):
+    from dvf import health
+
+    f = tmp_path / "beat"
+    assert health.main([str(f)]) == 1  # not connected yet
+    hb = health.Heartbeat(str(f))
+    hb.beat(connected=False)
+    assert not f.exists() and not hb.due()  # a disconnected process does not beat
+    hb._next = 0.0
+    assert hb.due()
+    hb.beat(connected=True)
+    assert health.main([str(f), "5"]) == 0
+    old = f.stat().st_mtime - 60
+    os.utime(f, (old, old))
+    assert health.main([str(f), "5"]) == 1  # stale: stuck or cut off
 
 
 @pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose is not installed")
-def test_the_compose_file_passes_docker_compose_config():
-    p = subprocess.run(["docker-compose", "-f", str(ROOT / "docker-compose.yml"), "config", "-q"],
-                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+def test_the_compose_files_pass_docker_compose_config():
+    base = ["docker-compose", "-f", str(ROOT / "docker-compose.yml")]
+    p = subprocess.run([*base, "config", "-q"], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert p.returncode == 0, p.stderr
+    p = subprocess.run([*base, "-f", str(ROOT / OVERRIDE_FILE), "config"], capture_output=True, text=True,
+                       timeout=60, cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    router = p.stdout.split("\n  router:\n", 1)[1].split("\n  node-", 1)[0]
+    assert "image: dvf:latest" in router and "- router" in router and "dvf.health" in router
 
 
 @pytest.mark.timeout(240)
