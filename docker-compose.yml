@@ -35,7 +35,7 @@ services:
     restart: on-failure
     depends_on:
       - router
-    command: ["dvf", "orchestrator", "--grid", "B", "--algorithm", "dvf", "--learn-steps", "60000", "--eval-steps", "60000", "--run-id", "B-dvf-s0-t0", "--mode", "client", "--connect", "tcp/router:7447", "--connect-timeout", "60", "--checkpoint-dir", "/runs/B/checkpoints", "--checkpoint-every", "1000", "--health-file", "/tmp/dvf.health", "--out", "/runs/B", "--quiet"]
+    command: ["dvf", "orchestrator", "--grid", "B", "--algorithm", "dvf", "--learn-steps", "60000", "--eval-steps", "60000", "--run-id", "B-dvf-s0-t0", "--mode", "client", "--connect", "tcp/router:7447", "--connect-timeout", "60", "--checkpoint-dir", "/runs/B/checkpoints", "--checkpoint-every", "1000", "--health-file", "/tmp/dvf.health", "--out", "/runs/B"]
   plant:
     <<: *dvf
     restart: on-failure

@@ -9,6 +9,7 @@ from plant.grid import load_grid
 ZENOHD_IMAGE = "eclipse/zenoh:1.10.2"  # the zenohd release that eclipse-zenoh 1.10.2 (our wire) speaks
 HEALTH_FILE = "/tmp/dvf.health"  # noqa: S108 - inside the container, private to it
 OVERRIDE_FILE = "docker-compose.dvf-router.yml"
+ROUTER_PORT = "127.0.0.1:7447:7447"  # host address:port -> the router's 7447
 
 HEADER = """\
 # Written by `dvf compose --grid {grid}{router_flag}`; edit the generator, not this file.
@@ -54,7 +55,7 @@ def compose_yaml(grid: str, algorithm: str = "dvf", learn_steps: int = 60000, ev
               "--connect-timeout", "60", "--checkpoint-dir", f"/runs/{name}/checkpoints", "--checkpoint-every",
               str(checkpoint_every), "--health-file", HEALTH_FILE]
     services: list[tuple[str, list[str], str]] = [
-        ("orchestrator", ["dvf", "orchestrator", *common, "--out", f"/runs/{name}", "--quiet"], "on-failure"),
+        ("orchestrator", ["dvf", "orchestrator", *common, "--out", f"/runs/{name}"], "on-failure"),
         ("plant", ["dvf", "plant", *common], "on-failure"),
     ]
     services += [(f"node-{d.lower()}", ["dvf", "node", "--id", d, *common], "on-failure") for d in g.distributors]
@@ -62,11 +63,13 @@ def compose_yaml(grid: str, algorithm: str = "dvf", learn_steps: int = 60000, ev
     out = [HEADER.format(grid=name, router_flag=flag), 'version: "3.8"', "", "x-dvf: &dvf", "  image: dvf:latest",
            "  build:", "    context: .", "    args:", f"      BASE: {base}", "  init: true", "  volumes:",
            "    - runs:/runs", "  environment:", '    PYTHONUNBUFFERED: "1"', *_healthcheck("  "), "", "services:"]
+    # Published on the host's loopback only, for `dvf watch` there: this router has no access control.
+    ports = ["    ports:", f'      - "{ROUTER_PORT}"']
     if router == "dvf":
-        out += ["  router:", "    <<: *dvf", "    restart: unless-stopped",
+        out += ["  router:", "    <<: *dvf", "    restart: unless-stopped", *ports,
                 f"    command: {_argv(_dvf_router_command())}"]
     else:
-        out += ["  router:", f"    image: {ZENOHD_IMAGE}", "    init: true", "    restart: unless-stopped",
+        out += ["  router:", f"    image: {ZENOHD_IMAGE}", "    init: true", "    restart: unless-stopped", *ports,
                 "    volumes:", "      - ./configs/zenoh/router.json5:/cfg/router.json5:ro",
                 f"    command: {_argv(['-c', '/cfg/router.json5'])}"]
     for svc, argv, restart in services:

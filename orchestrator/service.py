@@ -238,7 +238,31 @@ class Orchestrator:
         return 0
 
 
+class LineProgress:
+    """Progress as a plain line every `every_s` seconds, for logs (docker, files) where a bar is noise."""
+
+    def __init__(self, total: int, desc: str, every_s: float = 10.0) -> None:
+        self.total, self.desc, self.every_s = total, desc, every_s
+        self.n = 0
+        self.t0 = self._last = time.monotonic()
+
+    def update(self, k: int) -> None:
+        """Count k more ticks; print a line if one is due or the run is complete."""
+        self.n += k
+        now = time.monotonic()
+        if now - self._last >= self.every_s or self.n >= self.total:
+            self._last = now
+            rate = self.n / max(now - self.t0, 1e-9)
+            print(f"{self.desc}: tick {self.n}/{self.total} ({100 * self.n / max(self.total, 1):.0f}%), "
+                  f"{rate:,.0f} ticks/s", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        """Nothing to clean up (the interface of tqdm)."""
+
+
 def _bar(total: int, show: bool, desc: str):
+    if show and not sys.stderr.isatty():
+        return LineProgress(total, desc)
     from tqdm import tqdm
 
     return tqdm(total=total, unit="tick", unit_scale=True, disable=not show, desc=desc, dynamic_ncols=True,

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from orchestrator.compose import compose_yaml
+from orchestrator.compose import ROUTER_PORT, compose_yaml
 from orchestrator.config import ExperimentConfig, ProtocolConfig
 from orchestrator.experiment import cost_sha256
 from tests.test_distributed import ROOT, engine_run
@@ -58,7 +58,10 @@ class Grid:
         self.runs.mkdir()
         self.runs.chmod(0o777)  # the containers run as an unprivileged user
         text = compose_yaml("B", "dvf", learn, evals, router="dvf", checkpoint_every=every)
-        (tmp / "docker-compose.yml").write_text(text.replace("    - runs:/runs", f"    - {self.runs}:/runs"))
+        text = text.replace("    - runs:/runs", f"    - {self.runs}:/runs")
+        text = text.replace(f'    ports:\n      - "{ROUTER_PORT}"\n', "")  # no clash with a grid the user runs
+        assert ROUTER_PORT not in text
+        (tmp / "docker-compose.yml").write_text(text)
         self.project = f"dvftest{os.getpid()}{tmp.name[-6:].lower().replace('_', '')}"
         self.dc = ["docker-compose", "-f", str(tmp / "docker-compose.yml"), "-p", self.project]
 
