@@ -30,7 +30,7 @@ class Plant:
         self.keys = svc.keys
         self.grid = load_grid(rc.grid)
         self.p = rc.experiment.protocol
-        self.sim = PlantSim(self.grid, self.p.seed, np.array([rc.trial]), rc.experiment.outages)
+        self.sim = PlantSim(self.grid, self.p.seed, np.array([rc.trial]), rc.experiment.outages, memo_solve=True)
         self.topology_ticks = set(topology.changes(self.sim.outages))
         vw = self.sim.views
         self.names = self.grid.distributors

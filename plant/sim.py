@@ -8,12 +8,17 @@ from dvf import rng
 from plant import physics, spaces, topology
 from plant.grid import Grid
 
+MEMO_MAX = 1 << 18  # solves remembered by a memoising plant (about 30 MB on the largest shipped grid)
+
 
 class PlantSim:
     """Resistor levels and last solve of B runs of one grid (a distributed plant is B = 1)."""
 
-    def __init__(self, grid: Grid, seed: int, trials: np.ndarray, outages=()) -> None:
+    def __init__(self, grid: Grid, seed: int, trials: np.ndarray, outages=(), memo_solve: bool = False) -> None:
         self.grid = grid
+        # A plant of one run revisits the same resistor settings over and over: remember their
+        # solves (the same arrays physics.solve returns, so results are unchanged bit for bit).
+        self._memo: dict[bytes, np.ndarray] | None = {} if memo_solve else None
         self.outages = topology.for_grid(grid, outages)
         self.in_service: np.ndarray | None = None  # None: every line in service
         self.circuit = physics.circuit(grid)
@@ -44,7 +49,7 @@ class PlantSim:
     def set_levels(self, level: np.ndarray) -> None:
         """Put the resistors at given levels (B, L) as at an episode start and solve."""
         self.level = np.asarray(level, dtype=np.int64).reshape(self.level.shape).copy()
-        self.v_bus = physics.solve(self.circuit, self.level, self.in_service)
+        self.v_bus = self._solve()
         self.line_state = spaces.line_states(self.views, self.v_bus, None, self.level)
 
     def apply(self, req: np.ndarray, tick: int | None = None) -> None:
@@ -53,9 +58,21 @@ class PlantSim:
             self.at_tick(tick)
         change = physics.arbitrate(req, self.lines_views)
         self.level = physics.move(self.level, change, self.circuit.n_levels)
-        v_new = physics.solve(self.circuit, self.level, self.in_service)
+        v_new = self._solve()
         self.line_state = spaces.line_states(self.views, v_new, self.v_bus, self.level)
         self.v_bus = v_new
+
+    def _solve(self) -> np.ndarray:
+        if self._memo is None:
+            return physics.solve(self.circuit, self.level, self.in_service)
+        key = self.level.tobytes() + (b"" if self.in_service is None else self.in_service.tobytes())
+        v = self._memo.get(key)
+        if v is None:
+            if len(self._memo) >= MEMO_MAX:
+                self._memo.clear()
+            v = self._memo[key] = physics.solve(self.circuit, self.level, self.in_service)
+            v.flags.writeable = False  # shared by every tick with these levels
+        return v
 
     @property
     def node_states(self) -> np.ndarray:

@@ -100,3 +100,24 @@ def test_distributed_run_with_an_outage_equals_the_engine(tmp_path):
     topo = [x for x in ev if x["event"] == "topology"]
     assert [x["tick"] for x in topo] == [500, 1300, 1400, 1450]
     assert topo[0]["open_lines"] == [6] and topo[1]["open_lines"] == []
+
+
+def test_a_memoising_plant_gives_the_same_voltages_and_states_as_solving_every_tick():
+    from plant.sim import PlantSim
+
+    g = load_grid("D")
+    outages = [LineOutage("D", 6, 300, 700)]
+    plain, memo = (PlantSim(g, 5, np.array([2]), outages, memo_solve=m) for m in (False, True))
+    draw = np.random.default_rng(0)
+    for sim in (plain, memo):
+        sim.reset(0)
+    for t in range(1000):
+        # Mostly "double everything": the levels pin at the top and settings repeat.
+        v = plain.views.owner.size
+        req = draw.integers(-1, 2, size=(1, v)) if t % 10 == 0 else np.ones((1, v), dtype=np.int64)
+        for sim in (plain, memo):
+            sim.apply(req, t)
+            if t % 100 == 99:
+                sim.reset(t + 1)
+        assert np.array_equal(plain.v_bus, memo.v_bus) and np.array_equal(plain.node_states, memo.node_states)
+    assert 10 < len(memo._memo) < 500  # settings came back, and were answered from memory
