@@ -27,6 +27,8 @@ services:
     image: eclipse/zenoh:1.10.2
     init: true
     restart: unless-stopped
+    ports:
+      - "127.0.0.1:7447:7447"
     volumes:
       - ./configs/zenoh/router.json5:/cfg/router.json5:ro
     command: ["-c", "/cfg/router.json5"]

@@ -172,11 +172,17 @@ def test_a_grid_runs_through_a_router_with_access_control(tmp_path):
     cfg = tmp_path / "zenoh"
     assert subprocess.run([*DVF, "acl", "--grid", "B", "--out-dir", str(cfg), "--listen", ep, "--connect", ep],
                           capture_output=True, timeout=60, cwd=ROOT).returncode == 0
-    run = ["--grid", "B", "--algorithm", "dvf", "--learn-steps", "600", "--eval-steps", "200", "--run-id", "acl"]
+    run_grid_through_router(tmp_path, cfg, ep, "acl")
+
+
+def run_grid_through_router(tmp_path, cfg, ep: str, run_id: str) -> None:
+    """Grid B (dvf, 600 + 200 ticks) through `dvf router` with cfg/router.json5, every process a
+    client with its own cfg/<user>.json5; asserts the engine's exact cost series."""
+    run = ["--grid", "B", "--algorithm", "dvf", "--learn-steps", "600", "--eval-steps", "200", "--run-id", run_id]
     procs = [subprocess.Popen([*DVF, "router", "--zenoh-config", str(cfg / "router.json5")], cwd=ROOT,
                               stdout=subprocess.DEVNULL)]
     try:
-        _wait_port(ep)
+        _wait_port(ep)  # a bare TCP connect (a TLS router only logs the failed handshake)
         as_client = lambda u: ["--mode", "client", "--zenoh-config", str(cfg / f"{u}.json5")]  # noqa: E731
         procs.append(subprocess.Popen([*DVF, "orchestrator", *run, *as_client("orchestrator"), "--out",
                                        str(tmp_path / "out"), "--quiet"], cwd=ROOT))

@@ -14,10 +14,8 @@ import zenoh
 
 from dvf.cli import main as dvf_main
 from dvf.transport import free_tcp_endpoint
-from orchestrator.config import ExperimentConfig, ProtocolConfig
-from orchestrator.experiment import cost_sha256
-from tests.test_deploy import DVF, _wait_port, stop_all
-from tests.test_distributed import ROOT, engine_run
+from tests.test_deploy import run_grid_through_router
+from tests.test_distributed import ROOT
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")
 GEN = ["bash", str(ROOT / "deploy" / "gen-certs.sh")]
@@ -94,23 +92,7 @@ def test_dvf_acl_refuses_tls_without_certificates(tmp_path, certs, capsys):
 @pytest.mark.timeout(240)
 def test_a_grid_runs_through_a_tls_router_with_access_control(tmp_path, certs):
     ep, cfg = tls_deployment(tmp_path, certs)
-    run = ["--grid", "B", "--algorithm", "dvf", "--learn-steps", "600", "--eval-steps", "200", "--run-id", "tls"]
-    procs = [subprocess.Popen([*DVF, "router", "--zenoh-config", str(cfg / "router.json5")], cwd=ROOT,
-                              stdout=subprocess.DEVNULL)]
-    try:
-        _wait_port(ep)  # a bare TCP connect: the router only logs the failed handshake
-        as_client = lambda u: ["--mode", "client", "--zenoh-config", str(cfg / f"{u}.json5")]  # noqa: E731
-        procs.append(subprocess.Popen([*DVF, "orchestrator", *run, *as_client("orchestrator"), "--out",
-                                       str(tmp_path / "out"), "--quiet"], cwd=ROOT))
-        procs.append(subprocess.Popen([*DVF, "plant", *run, *as_client("plant")], cwd=ROOT))
-        for d in ("D0", "D1", "D2", "D3"):
-            procs.append(subprocess.Popen([*DVF, "node", "--id", d, *run, *as_client(d)], cwd=ROOT))
-        assert procs[1].wait(timeout=200) == 0
-    finally:
-        stop_all(procs)
-    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    cost, _ = engine_run("B", "dvf", ExperimentConfig(protocol=ProtocolConfig(learn_steps=600, eval_steps=200)))
-    assert summary["runs"][0]["cost_series_sha256"] == cost_sha256(cost)
+    run_grid_through_router(tmp_path, cfg, ep, "tls")
 
 
 @pytest.fixture
