@@ -45,38 +45,39 @@ def node(endpoint: str, grid: str, name: str, ticks: int) -> None:
         req, nb = svc.publisher(f"floor/req/{name}"), svc.publisher(f"floor/nb/{name}")
         svc.watch_liveliness(svc.keys.alive_all)
         svc.announce()
-        seen: dict[int, int] = {}
-        early, live = [], set()
-        while not live >= set(nbrs):  # a neighbour's token follows its subscriptions: puts are not lost
-            item = svc.get(30.0)
-            if item is None:
-                return
-            if item.tag == "alive" and not item.delete:
-                live.add(item.key.split("/")[4])
+        seen: dict[int, int] = {}  # tick -> neighbour messages of it so far
+        early: list = []  # observations that came while waiting for something else
+        live: set[str] = set()
+
+        def take(item) -> None:
+            if item.tag == "nb":
+                k = _tick_of(item.payload)
+                seen[k] = seen.get(k, 0) + 1
             elif item.tag == "obs":
                 early.append(item)
-        for t in range(ticks):
-            while True:
-                item = early.pop() if early else svc.get(30.0)
+            elif item.tag == "alive" and not item.delete:
+                live.add(item.key.split("/")[4])
+
+        def pump(done) -> bool:
+            while not done():
+                item = svc.get(30.0)
                 if item is None:
-                    return
-                if item.tag == "obs":
-                    break
-                if item.tag == "nb":
-                    k = _tick_of(item.payload)
-                    seen[k] = seen.get(k, 0) + 1
+                    return False
+                take(item)
+            return True
+
+        # A neighbour's token follows its subscriptions: once seen, puts to it are not lost.
+        if not pump(lambda: live >= set(nbrs)):
+            return
+        for t in range(ticks):
+            if not pump(lambda: bool(early)):
+                return
+            early.pop()
             body = t.to_bytes(4, "little") + PAYLOAD
             req.put(body)
             nb.put(body)
-            while seen.get(t, 0) < len(nbrs):  # the neighbour terms of this tick, as a learner waits
-                item = svc.get(30.0)
-                if item is None:
-                    return
-                if item.tag == "nb":
-                    k = _tick_of(item.payload)
-                    seen[k] = seen.get(k, 0) + 1
-                elif item.tag == "obs":
-                    early.append(item)  # the next tick's, once the plant has every request
+            if not pump(lambda t=t: seen.get(t, 0) >= len(nbrs)):  # this tick's neighbour terms, as a learner waits
+                return
             seen.pop(t, None)
 
 

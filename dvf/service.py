@@ -16,7 +16,7 @@ import zenoh
 
 from dvf import wire
 from dvf.health import Heartbeat
-from dvf.transport import TransportConfig, connected, open_session
+from dvf.transport import TransportConfig, has_links, open_session
 
 
 @dataclass(frozen=True)
@@ -104,7 +104,8 @@ class Service:
     def get(self, timeout: float) -> Item | None:
         """Next inbox item, or None after `timeout` seconds."""
         if self.heartbeat.due():
-            self.heartbeat.beat(connected(self.session, self.tc.mode))
+            # A router is up while its session is; anyone else needs a link to the grid.
+            self.heartbeat.beat(self.tc.mode == "router" or has_links(self.session))
         try:
             return self._q.get(timeout=max(0.0, timeout))
         except queue.Empty:

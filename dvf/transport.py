@@ -69,7 +69,7 @@ def open_session(tc: TransportConfig) -> zenoh.Session:
                              f"router that is not running") from None
     if tc.connect:
         deadline = time.monotonic() + tc.connect_timeout_s
-        while not (session.info.peers_zid() or session.info.routers_zid()):
+        while not has_links(session):
             if time.monotonic() > deadline:
                 session.close()
                 raise TransportError(f"no zenoh peer answered at {', '.join(tc.connect)} within "
@@ -78,11 +78,9 @@ def open_session(tc: TransportConfig) -> zenoh.Session:
     return session
 
 
-def connected(session: zenoh.Session, mode: str) -> bool:
-    """Whether a session can reach anyone: a client needs its router, a peer any peer or router."""
-    if mode == "router":
-        return True
-    return bool(session.info.routers_zid()) or (mode == "peer" and bool(session.info.peers_zid()))
+def has_links(session: zenoh.Session) -> bool:
+    """Whether a session is linked to any peer or router."""
+    return bool(session.info.peers_zid() or session.info.routers_zid())
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:

@@ -8,7 +8,9 @@ from dvf import rng
 from plant import physics, spaces, topology
 from plant.grid import Grid
 
-MEMO_MAX = 1 << 18  # solves remembered by a memoising plant (about 30 MB on the largest shipped grid)
+# Solves a memoising plant keeps: about 500 B each on grid D, so at most about 33 MiB; a full
+# protocol on grid B visits 38906 distinct settings.
+MEMO_MAX = 1 << 16
 
 
 class PlantSim:
