@@ -21,12 +21,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from dvf.config import ExperimentConfig, ProtocolConfig, load_experiment  # noqa: E402
+from dvf.ticks import Timeline, act_and_value  # noqa: E402
+from engine.experiment import run_experiment  # noqa: E402
+from engine.local import LocalEngine, RunSpec  # noqa: E402
 from node_agent.agent import TabularAgents  # noqa: E402
 from node_agent.qlearning import weighted_sum  # noqa: E402
 from node_agent.weights import weight_rows  # noqa: E402
-from orchestrator.config import ExperimentConfig, ProtocolConfig, load_experiment  # noqa: E402
-from orchestrator.engine import LocalEngine, RunSpec  # noqa: E402
-from orchestrator.experiment import run_experiment  # noqa: E402
 from plant import spaces  # noqa: E402
 from plant.grid import load_grid  # noqa: E402
 from plant.sim import PlantSim  # noqa: E402
@@ -85,11 +86,12 @@ def per_node_loop(grid_name: str, cfg: ExperimentConfig, spec: RunSpec) -> np.nd
     """One run with the same kernels, one node at a time (batch of one everywhere)."""
     g = load_grid(grid_name)
     p = cfg.protocol
+    tl = Timeline(p, cfg.learning)
     plant = PlantSim(g, p.seed, np.array([spec.trial]))
-    vw = spaces.views(g)
+    vw = spaces.view_index(g)
     nodes = []
     for i in range(g.n_dist):
-        ag = TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], p.seed, [spec.trial], cfg.learning, p.learn_steps)
+        ag = TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], [spec.trial], tl)
         wr, wv = weight_rows(spec.algorithm, i, g.neighbours[i], g.n_dist)
         nodes.append((ag, vw.select(np.array([i])), wr[None, None], wv[None, None]))
     cost = np.zeros(p.total_steps)
@@ -104,16 +106,18 @@ def per_node_loop(grid_name: str, cfg: ExperimentConfig, spec: RunSpec) -> np.nd
         r = plant.rewards
         cost[t] = spaces.step_cost(r)[0]
         s_tp1 = plant.node_states
-        boundary = (t + 1) % p.episode_steps == 0 and t + 1 < p.total_steps
-        v = np.array([[nodes[i][0].values(s_tp1[:, [i]])[0, 0] for i in range(g.n_dist)]])
-        if boundary:
+        s_reset = None
+        if tl.resets_after(t):
             plant.reset(t + 1)
-        s_act = plant.node_states if boundary else s_tp1
-        new_acts = [nodes[i][0].act(t + 1, s_act[:, [i]])[0] if t + 1 < p.total_steps else acts[i]
-                    for i in range(g.n_dist)]
+            s_reset = plant.node_states
+        steps = [act_and_value(nodes[i][0], t + 1, s_tp1[:, [i]], None if s_reset is None else s_reset[:, [i]],
+                               tl.is_final(t + 1)) for i in range(g.n_dist)]
+        v = np.array([[step[1][0, 0] for step in steps]])
         for i, (ag, _vwi, wr, wv) in enumerate(nodes):
-            ag.learn(t, s[:, [i]], acts[i], weighted_sum(wr, r), weighted_sum(wv, v))
-        s, acts = s_act, new_acts
+            if tl.learns(t):
+                ag.learn(t, s[:, [i]], acts[i], weighted_sum(wr, r), weighted_sum(wv, v))
+        if not tl.is_final(t + 1):
+            s, acts = (s_tp1 if s_reset is None else s_reset), [step[0] for step in steps]
     return cost
 
 

@@ -137,7 +137,7 @@ def plant(grid: str, ticks: int) -> dict:
 def real_run(grid: str, ticks: int) -> dict:
     with tempfile.TemporaryDirectory() as d:
         learn = ticks * 3 // 4
-        p = subprocess.run([sys.executable, "-m", "dvf.cli", "up", "--grid", grid, "--learn-steps", str(learn),
+        p = subprocess.run([sys.executable, "-m", "apps.cli", "up", "--grid", grid, "--learn-steps", str(learn),
                             "--eval-steps", str(ticks - learn), "--out", d], cwd=ROOT, capture_output=True,
                            text=True)
         if p.returncode != 0:

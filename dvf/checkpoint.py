@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dvf.errors import DvfError
+
 # File layout (all integers little-endian):
 #   prefix   MAGIC (8 bytes) | format version (u32) | header length H (u32)
 #   header   H bytes of UTF-8 JSON {"meta": {...}, "arrays": [{"name", "dtype", "shape", "offset", "nbytes"}, ...]}
@@ -32,7 +34,7 @@ FIX_VERSION = "delete it or resume with the dvf version that wrote it"
 FIX_MISMATCH = "delete it or start with the configuration it was written with"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(DvfError, ValueError):
     """A checkpoint that cannot be written or read; the message is one line naming the file, the cause and the fix."""
 
 
@@ -243,3 +245,29 @@ def save(path: Path, arrays: dict[str, np.ndarray], meta: dict, *, force: bool =
         if tmp is not None:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
+
+
+class RoleCheckpoint:
+    """One process's checkpoint file, `<dir>/<name>.ckpt`; its meta names the role, the id and the run's digest.
+
+    Without a directory every call is a no-op, so a role never asks whether it checkpoints.
+    """
+
+    def __init__(self, directory: str | None, name: str, role: str, ident: str, digest: str) -> None:
+        self.path = Path(directory) / f"{name}.ckpt" if directory else None
+        self.meta = {"role": role, "id": ident, "digest": digest}
+
+    @property
+    def enabled(self) -> bool:
+        """Whether this process keeps a checkpoint at all."""
+        return self.path is not None
+
+    def load(self, shapes: dict[str, tuple[int, ...]] | None = None) -> tuple[dict[str, np.ndarray], dict] | None:
+        """The arrays and meta of this run's checkpoint, None if there is none; CheckpointError if it is bad."""
+        return None if self.path is None else guard(self.path, self.meta, shapes=shapes)
+
+    def save(self, arrays: dict[str, np.ndarray], **meta) -> None:
+        """Write `arrays` with this role's meta plus `meta`, atomically."""
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            save(self.path, arrays, {**self.meta, **meta})

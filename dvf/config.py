@@ -1,17 +1,24 @@
-"""Frozen-dataclass configs from TOML with typed `section.field=value` overrides."""
+"""Every config that more than one role uses, as frozen dataclasses loaded from TOML with typed overrides."""
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
+import os
 import tomllib
 import typing
+from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
+
+from dvf.errors import DvfError
 
 T = TypeVar("T")
 
 
-class ConfigError(ValueError):
+class ConfigError(DvfError, ValueError):
     """A config file or override that cannot be used; the message names the field and the fix."""
 
 
@@ -90,6 +97,162 @@ def load(cls: type[T], path: str | Path | None, overrides: list[str] | None = No
             doc = tomllib.loads(Path(path).read_text())
         except FileNotFoundError:
             raise ConfigError(f"{path}: no such config file") from None
+        except UnicodeDecodeError as e:
+            raise ConfigError(f"{path}: not UTF-8 text (byte {e.start}); save it as UTF-8 TOML") from None
+        except IsADirectoryError:
+            raise ConfigError(f"{path}: a directory, not a config file") from None
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{path}: not valid TOML ({e})") from None
     return from_dict(cls, merge(doc, parse_overrides(overrides)), where)
+
+
+# ---- the configs every role shares ---------------------------------------------------------------
+
+CONFIG_DIR = Path(os.environ.get("DVF_CONFIG_DIR", Path(__file__).resolve().parents[1] / "configs"))
+PAPER = CONFIG_DIR / "experiments" / "paper.toml"
+ALGORITHMS = ("global", "local", "dreward", "dvf")  # the four weightings of docs/model.md section 5
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    """How long a run is and how it is seeded (docs/model.md section 7)."""
+
+    episode_steps: int = 300  # ticks between resistor resets [paper]
+    learn_steps: int = 60000  # learning ticks [paper]
+    eval_steps: int = 60000  # evaluation ticks, no learning [paper, Fig. 3]
+    trials: int = 10  # independent trials per grid and algorithm [paper]
+    seed: int = 0  # root of every counter-based random draw
+
+    @property
+    def total_steps(self) -> int:
+        """Ticks of a whole run."""
+        return self.learn_steps + self.eval_steps
+
+
+@dataclass(frozen=True)
+class LearningConfig:
+    """Learning-rule constants; the schedules (dvf/ticks.py) are stated over the learning phase, so they scale."""
+
+    gamma: float = 0.95  # discount per tick [paper]
+    alpha0: float = 0.1  # learning rate at tick 0 [paper]
+    alpha_decay: float = 0.1  # alpha falls by this factor over the learning phase [choice]
+    eps_hold_frac: float = 0.5  # fraction of learning with epsilon = 1 [paper: 30000 of 60000]
+    eps_final: float = 0.05  # epsilon at the end of learning [choice]
+    eval_epsilon: float = 0.05  # exploration during evaluation [paper]
+
+
+@dataclass(frozen=True)
+class LineOutage:
+    """Line `line` (its id in the grid file) of grid `grid` is open for ticks start_tick <= t < end_tick."""
+
+    grid: str  # name of the grid the outage belongs to (line ids are per grid)
+    line: int  # line id
+    start_tick: int  # first tick without the line
+    end_tick: int  # first tick with the line restored
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """A whole experiment: protocol, learning rule, and which grids and algorithms."""
+
+    protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
+    learning: LearningConfig = field(default_factory=LearningConfig)
+    grids: tuple[str, ...] = ("A", "B", "C", "D")
+    algorithms: tuple[str, ...] = ALGORITHMS
+    outages: tuple[LineOutage, ...] = ()  # scheduled line outages ([[outages]] grid, line, start_tick, end_tick)
+
+    def __post_init__(self) -> None:
+        p = self.protocol
+        if p.learn_steps < 0 or p.eval_steps < 0 or p.total_steps < 1:
+            raise ConfigError("protocol: learn_steps and eval_steps must be >= 0, not both 0")
+        if p.episode_steps < 1 or p.trials < 1 or p.seed < 0:
+            raise ConfigError("protocol: episode_steps and trials must be >= 1, seed >= 0")
+        bad = [a for a in self.algorithms if a not in ALGORITHMS]
+        if bad or not self.algorithms:
+            raise ConfigError(f"algorithms: unknown {bad}; choose from {', '.join(ALGORITHMS)}")
+        lr = self.learning
+        if not (0 < lr.gamma < 1 and 0 < lr.alpha0 <= 1 and 0 < lr.alpha_decay <= 1
+                and 0 <= lr.eps_hold_frac <= 1 and 0 < lr.eps_final <= 1 and 0 <= lr.eval_epsilon <= 1):
+            raise ConfigError("learning: need 0<gamma<1, 0<alpha0<=1, 0<alpha_decay<=1, "
+                              "0<=eps_hold_frac<=1, 0<eps_final<=1, 0<=eval_epsilon<=1")
+
+    def outages_of(self, grid: str) -> tuple[LineOutage, ...]:
+        """The outages scheduled on the grid named `grid`."""
+        return tuple(o for o in self.outages if o.grid == grid)
+
+
+def load_experiment(path: str | Path | None = PAPER, overrides: list[str] | None = None) -> ExperimentConfig:
+    """Experiment config from a TOML file (default: the paper's protocol) with overrides."""
+    return load(ExperimentConfig, path, overrides)
+
+
+def check_algorithm(name: str) -> str:
+    """The algorithm name, or ConfigError naming the choices."""
+    if name not in ALGORITHMS:
+        raise ConfigError(f"unknown algorithm {name!r}; choose from {', '.join(ALGORITHMS)}")
+    return name
+
+
+class GridIdentity(Protocol):
+    """What a run needs to know of its grid: its name, where it was read from and the file's hash."""
+
+    name: str
+    source: str
+    sha256: str
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One distributed run: every process of it is started with the same values."""
+
+    grid: str  # the grid's name (its `name` field): keys, summaries, outages
+    grid_file: str  # where the grid is read from (a path; only ever used to read it)
+    grid_sha256: str  # SHA-256 of the grid file's bytes: every process must read the same grid
+    algorithm: str  # global | local | dreward | dvf
+    trial: int  # trial index (selects the random streams)
+    experiment: ExperimentConfig
+    run_id: str  # key prefix dvf/<run_id>/...
+    tick_timeout_s: float = 5.0  # s a tick waits for a missing message before treating its sender as holding
+    start_timeout_s: float = 60.0  # s the orchestrator waits for every process to be ready
+    checkpoint_dir: str | None = None  # where processes keep their checkpoints (None: no checkpoints)
+    checkpoint_every: int = 0  # ticks between checkpoints (0: only when the process stops)
+
+    @property
+    def stall_s(self) -> float:
+        """S without a completed tick after which the orchestrator stops waiting for the plant to go on.
+
+        A cut link can freeze zenoh's receive threads for up to 10 s (its socket linger): well past that.
+        """
+        return max(30.0, 3 * self.tick_timeout_s)
+
+    @property
+    def give_up_s(self) -> float:
+        """S any process waits for a peer with no progress before it gives the run up (stall plus start timeout)."""
+        return self.stall_s + self.start_timeout_s
+
+    @classmethod
+    def of(cls, grid: GridIdentity, algorithm: str, trial: int, experiment: ExperimentConfig,
+           run_id: str | None = None, **options: Any) -> RunConfig:
+        """The run config of a loaded grid; the run id defaults to GRID-ALGORITHM-sSEED-tTRIAL."""
+        run_id = run_id or default_run_id(grid.name, algorithm, experiment.protocol.seed, trial)
+        return cls(grid.name, str(grid.source), grid.sha256, check_algorithm(algorithm), trial, experiment, run_id,
+                   **options)
+
+    @cached_property
+    def digest(self) -> str:
+        """Hash of everything that must agree between the processes of a run (the grid file's bytes included)."""
+        doc = {
+            "grid": self.grid_sha256,
+            "algorithm": self.algorithm,
+            "trial": self.trial,
+            "protocol": dataclasses.asdict(self.experiment.protocol),
+            "learning": dataclasses.asdict(self.experiment.learning),
+            "outages": [dataclasses.asdict(o) for o in self.experiment.outages_of(self.grid)],
+            "run": self.run_id,
+        }
+        return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def default_run_id(grid: str, algorithm: str, seed: int, trial: int) -> str:
+    """The run id processes agree on when none is given: grid-algorithm-seed-trial."""
+    return f"{grid}-{algorithm}-s{seed}-t{trial}"

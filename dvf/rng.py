@@ -1,4 +1,4 @@
-"""Counter-based random numbers (SPEC section 7): a uniform is a pure function of its coordinates."""
+"""Counter-based random numbers (docs/model.md section 8): a uniform is a pure function of its coordinates."""
 
 from __future__ import annotations
 

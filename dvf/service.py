@@ -1,4 +1,4 @@
-"""What every process of a distributed run shares: its session, inbox, publishers, token and log."""
+"""What every process of a distributed run shares: its session, inbox, routes, membership, log and skeleton."""
 
 from __future__ import annotations
 
@@ -9,14 +9,24 @@ import signal
 import time
 import uuid
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import zenoh
 
 from dvf import wire
+from dvf.checkpoint import RoleCheckpoint
+from dvf.config import RunConfig
+from dvf.errors import DvfError
 from dvf.health import Heartbeat
+from dvf.membership import Change, Membership
 from dvf.transport import TransportConfig, has_links, open_session
+
+HELLO_EVERY_S = 0.5  # s between repeated hello / ready logs while a process waits to start
+
+Handler = Callable[[wire.Msg, str], None]  # (message, key it came on)
 
 
 @dataclass(frozen=True)
@@ -29,8 +39,15 @@ class Item:
     delete: bool
 
 
-class Stop(Exception):
-    """Raised in the main thread on SIGINT/SIGTERM so that sessions close cleanly."""
+class Stop(BaseException):
+    """Raised in the main thread on SIGINT/SIGTERM so that sessions close cleanly.
+
+    A BaseException, like KeyboardInterrupt: no `except Exception` on the way (a decoder's, say) may swallow it.
+    """
+
+
+class RunError(DvfError):
+    """A run that cannot go on (a peer gone for good, a mismatched process); the message names the cause and fix."""
 
 
 def install_signal_handlers() -> None:
@@ -62,6 +79,9 @@ class Service:
         self._pubs: dict[str, zenoh.Publisher] = {}
         self.bad: Counter[str] = Counter()  # dropped messages by reason
         self.heartbeat = Heartbeat(tc.health_file)
+        self.members = Membership(self.keys)
+        self._routes: dict[str, tuple[type[wire.Msg], str | None, Handler]] = {}
+        self._on_member: Callable[[Change], None] | None = None
 
     def __enter__(self) -> Service:
         self.session = open_session(self.tc)
@@ -116,7 +136,7 @@ class Service:
         try:
             return wire.decode(item.payload, self.keys.run, kind)
         except wire.WireError as e:
-            self.bad[str(e).split(" ")[0].rstrip(":")] += 1
+            self.bad[e.reason] += 1
             return None
 
     def accept(self, item: Item, kind: type[wire.Msg], sender: str | None = None) -> wire.Msg | None:
@@ -132,6 +152,43 @@ class Service:
             self.bad["spoof"] += 1
             return None
         return m
+
+    def route(self, key: str, kind: type[wire.Msg], sender: str | None, handler: Handler) -> None:
+        """Subscribe to `key` and send its messages of `kind` from `sender` to handler(msg, key).
+
+        `sender` "@key" means the key's last segment; a message that breaks the contract is counted in
+        `bad` and dropped.
+        """
+        known = self._routes.get(kind.KIND)
+        if known is not None and known[2] != handler:
+            raise ValueError(f"two handlers for {kind.KIND} messages")
+        self._routes[kind.KIND] = (kind, sender, handler)
+        self.subscribe(key, kind.KIND)
+
+    def watch_members(self, on_change: Callable[[Change], None] | None = None) -> None:
+        """Follow the run's liveliness tokens in `members`; on_change(change) sees each join and leave."""
+        self._on_member = on_change
+        self.watch_liveliness(self.keys.alive_all)
+
+    def dispatch(self, item: Item) -> None:
+        """Hand one inbox item to its route, or to the membership."""
+        if item.tag == "alive":
+            change = self.members.update(item.key, item.delete)
+            if change is not None and self._on_member is not None:
+                self._on_member(change)
+            return
+        kind, sender, handler = self._routes[item.tag]
+        m = self.accept(item, kind, sender)
+        if m is not None:
+            handler(m, item.key)
+
+    def pump(self, timeout: float) -> bool:
+        """Dispatch the next inbox item, waiting at most `timeout` seconds; whether there was one."""
+        item = self.get(timeout)
+        if item is None:
+            return False
+        self.dispatch(item)
+        return True
 
     # ---- sending -----------------------------------------------------------------------------
     def publisher(self, key: str) -> zenoh.Publisher:
@@ -161,6 +218,71 @@ class Service:
         """Declare this instance's liveliness token (after every subscription is declared)."""
         key = self.keys.alive(self.role, self.ident, self.instance)
         self._entities.append(self.session.liveliness().declare_token(key))
+
+
+class Role:
+    """The skeleton of a process of a run: start, then ticks, then stop; its checkpoint saved however it ends.
+
+    A subclass sets ROLE, routes its messages in start() and returns whether the run got going;
+    ticks() runs until the end or a stop; stop() says bye and returns the exit code.
+    """
+
+    ROLE: ClassVar[str] = ""
+
+    def __init__(self, svc: Service, rc: RunConfig, ident: str, checkpoint_name: str) -> None:
+        self.svc, self.rc, self.keys, self.ident = svc, rc, svc.keys, ident
+        self.stopped = False  # set by a `stop` from the orchestrator (or by the role itself)
+        self.ckpt = RoleCheckpoint(rc.checkpoint_dir, checkpoint_name, self.ROLE, ident, rc.digest)
+
+    def run(self) -> int:
+        """start(), ticks(), stop(); returns stop()'s exit code (0 if the run never got going)."""
+        try:
+            if not self.start():
+                return 0
+            self.ticks()
+            return self.stop()
+        finally:
+            self.save_checkpoint()  # also on SIGTERM/SIGINT: nothing learned is lost
+
+    def start(self) -> bool:
+        """Subscribe, announce, meet the peers; whether the run got going (False: stopped first)."""
+        raise NotImplementedError
+
+    def ticks(self) -> None:
+        """Run the ticks until the end of the run or a stop."""
+        raise NotImplementedError
+
+    def stop(self) -> int:
+        """Say bye; returns the exit code."""
+        raise NotImplementedError
+
+    def save_checkpoint(self) -> None:
+        """Write what a restart needs (no-op for a role that keeps nothing, or without a checkpoint directory)."""
+
+    def wait(self, ready: Callable[[], bool], timeout_s: float) -> bool:
+        """Handle messages until ready() holds, the role is stopped or `timeout_s` pass; returns ready()."""
+        deadline = time.monotonic() + timeout_s
+        while not ready():
+            left = deadline - time.monotonic()
+            if self.stopped or left <= 0:
+                return False
+            self.svc.pump(min(left, 0.5))
+        return True
+
+    def hello(self, tick: int, event: str) -> None:
+        """Log `event` (hello or ready) with the run's digest and this instance, for the orchestrator's check."""
+        self.svc.log(tick, event, digest=self.rc.digest, instance=self.svc.instance)
+
+
+def serve(make: Callable[[Service], Role], tc: TransportConfig, rc: RunConfig, role: str, ident: str,
+          profile_name: str, stopped_code: int = 0) -> int:
+    """Run one role process: signals, session, role; SIGTERM or Ctrl-C ends it cleanly with `stopped_code`."""
+    install_signal_handlers()
+    try:
+        with Service(tc, rc.run_id, role, ident) as svc:
+            return run_profiled(make(svc).run, profile_name)
+    except Stop:
+        return stopped_code
 
 
 def run_profiled(fn, name: str):

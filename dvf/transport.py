@@ -6,13 +6,15 @@ import json
 import secrets
 import socket
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
+from dvf.errors import DvfError
 
-class TransportError(RuntimeError):
+
+class TransportError(DvfError, RuntimeError):
     """A session that cannot be opened or cannot reach its peers; the message names the fix."""
 
 
@@ -26,7 +28,6 @@ class TransportConfig:
     lease_ms: int = 1000  # ms; how soon others notice this process frozen or cut off
     connect_timeout_s: float = 10.0  # s; how long to wait for a connect endpoint to answer
     config_file: str | None = None  # a zenoh JSON5 config applied first (TLS, ACL, credentials)
-    extra: tuple[tuple[str, str], ...] = field(default_factory=tuple)  # (key, JSON5 value) overrides
     health_file: str | None = None  # a file touched every second while connected (container health checks)
 
 
@@ -48,11 +49,6 @@ def zenoh_config(tc: TransportConfig) -> zenoh.Config:
             # Block until a router answers rather than failing at once (start order does not matter).
             conf.insert_json5("connect/timeout_ms", json.dumps(int(tc.connect_timeout_s * 1000)))
     conf.insert_json5("transport/link/tx/lease", json.dumps(int(tc.lease_ms)))
-    for k, v in tc.extra:
-        try:
-            conf.insert_json5(k, v)
-        except Exception as e:  # noqa: BLE001
-            raise TransportError(f"zenoh config key {k}={v}: {e}") from None
     return conf
 
 
@@ -104,11 +100,3 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return f"tcp/{host}:{s.getsockname()[1]}"
-
-
-def write_json5(path: Path, tc: TransportConfig) -> None:
-    """Write tc as a standalone zenoh JSON5 config (for processes started by hand)."""
-    doc = {"mode": tc.mode, "scouting": {"multicast": {"enabled": False}},
-           "listen": {"endpoints": list(tc.listen)}, "connect": {"endpoints": list(tc.connect)},
-           "transport": {"link": {"tx": {"lease": tc.lease_ms}}}}
-    path.write_text(json.dumps(doc, indent=2))

@@ -18,8 +18,21 @@ SCHEMA = 1
 ROOT = "dvf"
 
 
+MAX_PAYLOAD_BYTES = 1 << 20  # a message is at most 1 MiB; anything larger is refused before decoding
+MAX_LOG_DEPTH = 8  # nesting of a log message's data
+MAX_LOG_ITEMS = 1000  # entries of all maps and lists in a log message's data
+
+
 class WireError(ValueError):
-    """A message that does not follow the contract (garbage, wrong schema, run, kind or field types)."""
+    """A message that does not follow the contract; `reason` names the rule it broke (counted in bad_messages).
+
+    Reasons: garbage, too-big, not-a-map, schema, unknown-kind, wrong-kind, header, other-run,
+    missing-field, field-type, bad-value, log-data, not-a-token.
+    """
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 # ---- key expressions ---------------------------------------------------------------------------
@@ -33,7 +46,7 @@ class Keys:
 
     def __post_init__(self) -> None:
         if not self.run or any(c in self.run for c in "/*$?#") or self.run != self.run.strip():
-            raise WireError(f"run id {self.run!r}: use letters, digits, '-' or '_' (no '/', '*', '$', '?', '#')")
+            raise WireError("bad-value", f"run id {self.run!r}: use letters, digits, '-' or '_' (no '/', '*', '$', '?', '#')")
 
     @property
     def base(self) -> str:
@@ -89,7 +102,7 @@ class Keys:
         """(role, id, instance) of a liveliness key; WireError if it is not one."""
         parts = str(key).split("/")
         if len(parts) != 6 or parts[:3] != [ROOT, self.run, "alive"]:
-            raise WireError(f"not a liveliness key of run {self.run}: {key}")
+            raise WireError("not-a-token", f"not a liveliness key of run {self.run}: {key}")
         return parts[3], parts[4], parts[5]
 
 
@@ -198,56 +211,82 @@ _SPECS: dict[type[Msg], list[tuple[str, str, bool]]] = {
 }
 
 
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _is_line(x: Any) -> bool:
+    return isinstance(x, list | tuple) and len(x) == 3 and _is_int(x[0]) and _is_number(x[1]) and _is_int(x[2])
+
+
+# base type -> (check, convert, what it must be)
+_SCALARS: dict[str, tuple[Any, Any, str]] = {
+    "int": (_is_int, int, "int"),
+    "float": (_is_number, float, "a finite number"),
+    "bool": (lambda x: isinstance(x, bool), bool, "bool"),
+    "str": (lambda x: isinstance(x, str), str, "str"),
+    "dict": (lambda x: isinstance(x, dict), dict, "a map"),
+}
+_LISTS: dict[str, tuple[Any, Any, str]] = {
+    "tuple[int, ...]": (_is_int, int, "a list of int"),
+    "tuple[float, ...]": (_is_number, float, "a list of finite numbers"),
+    "tuple[str, ...]": (lambda x: isinstance(x, str), str, "a list of str"),
+    "tuple[tuple[int, float, int], ...]": (_is_line, lambda x: (int(x[0]), float(x[1]), int(x[2])),
+                                            "a list of [line, finite volt, level]"),
+}
+
+
 def _field_check(cls: type[Msg], name: str, base: str, optional: bool, value: Any) -> Any:
     """The decoded value of one field (float fields accept ints, optional ones None)."""
     if value is None:
         if optional:
             return None
-        raise WireError(f"{cls.KIND}: field '{name}' is null")
-    if base == "int":
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise WireError(f"{cls.KIND}: field '{name}' must be int")
-        return value
-    if base == "float":
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-            raise WireError(f"{cls.KIND}: field '{name}' must be a finite number")
-        return float(value)
-    if base == "bool":
-        if not isinstance(value, bool):
-            raise WireError(f"{cls.KIND}: field '{name}' must be bool")
-        return value
-    if base == "str":
-        if not isinstance(value, str):
-            raise WireError(f"{cls.KIND}: field '{name}' must be str")
-        return value
-    if base == "dict":
-        if not isinstance(value, dict):
-            raise WireError(f"{cls.KIND}: field '{name}' must be a map")
-        return value
-    if base.startswith("tuple"):
-        if not isinstance(value, list | tuple):
-            raise WireError(f"{cls.KIND}: field '{name}' must be a list")
-        if "tuple[int, ...]" == base:
-            if not all(isinstance(x, int) and not isinstance(x, bool) for x in value):
-                raise WireError(f"{cls.KIND}: field '{name}' must be a list of int")
-            return tuple(value)
-        if "tuple[float, ...]" == base:
-            if not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in value):
-                raise WireError(f"{cls.KIND}: field '{name}' must be a list of finite numbers")
-            return tuple(float(x) for x in value)
-        if "tuple[str, ...]" == base:
-            if not all(isinstance(x, str) for x in value):
-                raise WireError(f"{cls.KIND}: field '{name}' must be a list of str")
-            return tuple(value)
-        # lines of an observation: (int, float, int) triples
-        out = []
-        for x in value:
-            if (not isinstance(x, list | tuple) or len(x) != 3 or not isinstance(x[0], int)
-                    or not isinstance(x[1], int | float) or not isinstance(x[2], int)):
-                raise WireError(f"{cls.KIND}: field '{name}' must be a list of [line, volt, level]")
-            out.append((int(x[0]), float(x[1]), int(x[2])))
-        return tuple(out)
-    raise WireError(f"{cls.KIND}: field '{name}' has an unknown type {base}")
+        raise WireError("field-type", f"{cls.KIND}: field '{name}' is null")
+    if base in _SCALARS:
+        ok, conv, what = _SCALARS[base]
+        if not ok(value):
+            raise WireError("field-type", f"{cls.KIND}: field '{name}' must be {what}")
+        return conv(value)
+    ok, conv, what = _LISTS[base]
+    if not isinstance(value, list | tuple) or not all(ok(x) for x in value):
+        raise WireError("field-type", f"{cls.KIND}: field '{name}' must be {what}")
+    return tuple(conv(x) for x in value)
+
+
+def _plain_data(value: Any, depth: int, budget: list[int]) -> bool:
+    """Whether a log's data is plain JSON-like data: str keys, bounded nesting and size, finite numbers."""
+    budget[0] -= 1
+    if budget[0] < 0 or depth > MAX_LOG_DEPTH:
+        return False
+    if value is None or isinstance(value, bool | str) or _is_int(value):
+        return True
+    if isinstance(value, float):
+        return math.isfinite(value)
+    if isinstance(value, list | tuple):
+        return all(_plain_data(x, depth + 1, budget) for x in value)
+    if isinstance(value, dict):
+        return all(isinstance(k, str) and _plain_data(v, depth + 1, budget) for k, v in value.items())
+    return False  # bytes, msgpack extension types
+
+
+def _check_body(cls: type[Msg], kw: dict[str, Any]) -> None:
+    """The rules of a kind beyond field types."""
+    if cls is Control and kw["cmd"] not in CONTROL_COMMANDS:
+        raise WireError("bad-value", f"ctl: unknown cmd {kw['cmd']!r}")
+    if cls is Request and len(kw["lines"]) != len(kw["requests"]):
+        raise WireError("bad-value", "req: 'lines' and 'requests' differ in length")
+    if cls is Request and any(r not in (-1, 0, 1) for r in kw["requests"]):
+        raise WireError("bad-value", "req: requests must be -1, 0 or +1")
+    if cls is Cost and not all(isinstance(k, str) and isinstance(v, list) and all(isinstance(n, str) for n in v)
+                               for k, v in kw["held"].items()):
+        raise WireError("field-type", "cost: 'held' must map a tick (str) to a list of node ids")
+    if cls is Log and not _plain_data(kw["data"], 0, [MAX_LOG_ITEMS]):
+        raise WireError("log-data", f"log: data must be plain (str keys, numbers, str, lists, maps), at most "
+                                    f"{MAX_LOG_DEPTH} deep and {MAX_LOG_ITEMS} items")
 
 
 def encode(msg: Msg) -> bytes:
@@ -263,35 +302,33 @@ def decode(data: bytes, run: str | None = None, kind: type[Msg] | None = None) -
 
     With `run`, messages of another run are refused; with `kind`, messages of another kind.
     """
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise WireError("too-big", f"{len(data)} bytes, more than {MAX_PAYLOAD_BYTES}")
     try:
         doc = msgpack.unpackb(data, raw=False, strict_map_key=True)
-    except Exception as e:  # noqa: BLE001 - msgpack raises many types on garbage
-        raise WireError(f"not msgpack ({type(e).__name__})") from None
+    except Exception as e:  # noqa: BLE001 - msgpack raises many types on garbage (Stop is no Exception)
+        raise WireError("garbage", f"not msgpack ({type(e).__name__})") from None
     if not isinstance(doc, dict):
-        raise WireError("not a msgpack map")
-    if doc.get("v") != SCHEMA:
-        raise WireError(f"schema {doc.get('v')!r}, expected {SCHEMA}")
-    cls = KINDS.get(doc.get("k"))  # type: ignore[arg-type]
+        raise WireError("not-a-map", "not a msgpack map")
+    v = doc.get("v")
+    if not _is_int(v) or v != SCHEMA:  # 1.0 and True equal 1 in Python, but are no schema version
+        raise WireError("schema", f"schema {v!r}, expected {SCHEMA}")
+    cls = KINDS.get(doc.get("k")) if isinstance(doc.get("k"), str) else None
     if cls is None:
-        raise WireError(f"unknown kind {doc.get('k')!r}")
+        raise WireError("unknown-kind", f"unknown kind {doc.get('k')!r}")
     if kind is not None and cls is not kind:
-        raise WireError(f"kind {cls.KIND}, expected {kind.KIND}")
+        raise WireError("wrong-kind", f"kind {cls.KIND}, expected {kind.KIND}")
     hdr_run, tick, sender = doc.get("run"), doc.get("tick"), doc.get("from")
     if not isinstance(hdr_run, str) or not isinstance(sender, str):
-        raise WireError(f"{cls.KIND}: header 'run' and 'from' must be str")
-    if isinstance(tick, bool) or not isinstance(tick, int) or tick < 0:
-        raise WireError(f"{cls.KIND}: header 'tick' must be an int >= 0")
+        raise WireError("header", f"{cls.KIND}: header 'run' and 'from' must be str")
+    if not _is_int(tick) or tick < 0:
+        raise WireError("header", f"{cls.KIND}: header 'tick' must be an int >= 0")
     if run is not None and hdr_run != run:
-        raise WireError(f"{cls.KIND}: for run {hdr_run!r}, not {run!r}")
+        raise WireError("other-run", f"{cls.KIND}: for run {hdr_run!r}, not {run!r}")
     kw: dict[str, Any] = {"run": hdr_run, "tick": tick, "sender": sender}
     for name, base, optional in _SPECS[cls]:
         if name not in doc:
-            raise WireError(f"{cls.KIND}: missing field '{name}'")
+            raise WireError("missing-field", f"{cls.KIND}: missing field '{name}'")
         kw[name] = _field_check(cls, name, base, optional, doc[name])
-    if cls is Control and kw["cmd"] not in CONTROL_COMMANDS:
-        raise WireError(f"ctl: unknown cmd {kw['cmd']!r}")
-    if cls is Request and len(kw["lines"]) != len(kw["requests"]):
-        raise WireError("req: 'lines' and 'requests' differ in length")
-    if cls is Request and any(r not in (-1, 0, 1) for r in kw["requests"]):
-        raise WireError("req: requests must be -1, 0 or +1")
+    _check_body(cls, kw)
     return cls(**kw)

@@ -23,7 +23,7 @@ def run(grid: str, learn_steps: int, eval_steps: int, episode_steps: int, reward
     obs, _ = env.reset(seed=seed)
     eval_cost, total = 0.0, learn_steps + eval_steps
     for t in range(total):
-        # Explore fully for the first half of learning, then decay to 0.05 (like SPEC section 6, shorter).
+        # Explore fully for the first half of learning, then decay to 0.05 (like docs/model.md section 7, shorter).
         hold = learn_steps // 2
         eps = 1.0 if t < hold else 0.05 ** (min(t - hold, learn_steps - hold) / max(1, learn_steps - hold))
         if not learn:

@@ -2,6 +2,6 @@
 
 import sys
 
-from dvf.cli import main
+from apps.cli import main
 
 sys.exit(main(["node", *sys.argv[1:]]))

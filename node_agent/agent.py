@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from dvf import rng
+from dvf.ticks import Timeline
 from node_agent import qlearning as ql
-from node_agent.config import LearningConfig
 
 DRAW_BLOCK = 256  # ticks of random draws computed at once
 
@@ -14,17 +14,16 @@ DRAW_BLOCK = 256  # ticks of random draws computed at once
 class TabularAgents:
     """Q tables of B runs x N nodes; the engine holds all nodes, a node process holds itself (1 x 1)."""
 
-    def __init__(self, n_states, n_actions, node_ids, seed: int, trials, learning: LearningConfig,
-                 learn_steps: int) -> None:
+    def __init__(self, n_states, n_actions, node_ids, trials, timeline: Timeline) -> None:
         self.layout = ql.table_layout(n_states, n_actions)
         self.trials = np.asarray(trials, dtype=np.int64)
         self.node_ids = np.asarray(node_ids, dtype=np.int64)
         self.q = ql.new_tables(self.layout, self.trials.size)
-        self.learning = learning
-        self.learn_steps = learn_steps
+        self.timeline = timeline
         streams = np.array([rng.Stream.EXPLORE, rng.Stream.ACTION, rng.Stream.TIE])
         # (3, B, N) keys of the three acting streams.
-        self._keys = rng.key(seed, self.trials[None, :, None], streams[:, None, None], self.node_ids[None, None, :])
+        self._keys = rng.key(timeline.protocol.seed, self.trials[None, :, None], streams[:, None, None],
+                             self.node_ids[None, None, :])
         self._u_t0, self._u = -1, np.empty((0,))
 
     def _draws(self, tick: int) -> np.ndarray:
@@ -39,7 +38,7 @@ class TabularAgents:
     def act(self, tick: int, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Actions (B, N) chosen at `tick` in states s (B, N), and V(s) from the same table."""
         u = self._draws(tick)
-        eps = self.learning.epsilon(tick, self.learn_steps)
+        eps = self.timeline.epsilon(tick)
         return ql.act(self.q, self.layout, s, eps, u[0], u[1], u[2])
 
     def values(self, s: np.ndarray) -> np.ndarray:
@@ -49,7 +48,7 @@ class TabularAgents:
     def learn(self, tick: int, s: np.ndarray, a: np.ndarray, reward_term: np.ndarray,
               value_term: np.ndarray) -> None:
         """Update Q[s, a] of the transition of `tick` (a no-op in the evaluation phase)."""
-        if tick >= self.learn_steps:
+        if not self.timeline.learns(tick):
             return
-        target = ql.td_target(reward_term, value_term, self.learning.gamma)
-        ql.update(self.q, self.layout, s, a, target, self.learning.alpha(tick, self.learn_steps))
+        target = ql.td_target(reward_term, value_term, self.timeline.learning.gamma)
+        ql.update(self.q, self.layout, s, a, target, self.timeline.alpha(tick))

@@ -1,4 +1,4 @@
-"""Pure tabular Q-learning kernels over a batch of runs and nodes (SPEC section 5).
+"""Pure tabular Q-learning kernels over a batch of runs and nodes (docs/model.md section 5).
 
 All nodes' tables of one run live in one flat float32 row; node i owns the slice
 ``offset[i] : offset[i] + n_states[i] * n_actions[i]`` laid out state-major.
@@ -22,11 +22,6 @@ class TableLayout:
     a_max: int
     valid: np.ndarray  # (N, a_max) bool: the actions each node has
     action_offset: np.ndarray  # (N, a_max) column of each action, 0 where the node lacks it
-
-    @property
-    def nbytes_per_run(self) -> int:
-        """Bytes of one run's tables (float32)."""
-        return 4 * self.total
 
 
 def table_layout(n_states: np.ndarray, n_actions: np.ndarray) -> TableLayout:

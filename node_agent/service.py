@@ -4,79 +4,71 @@ from __future__ import annotations
 
 import hashlib
 import time
-from pathlib import Path
 
 import numpy as np
 
-from dvf import checkpoint, wire
-from dvf.service import Service, Stop, cpu_seconds, install_signal_handlers, run_profiled, thread_cpu_seconds
+from dvf import wire
+from dvf.config import RunConfig
+from dvf.membership import Change
+from dvf.service import HELLO_EVERY_S, Role, RunError, Service, cpu_seconds, serve, thread_cpu_seconds
+from dvf.ticks import Timeline, act_and_value
 from dvf.transport import TransportConfig
 from node_agent.agent import TabularAgents
 from node_agent.qlearning import weighted_sum
 from node_agent.weights import needs_neighbours, weight_rows
-from orchestrator.config import RunConfig
 from plant import spaces, topology
 from plant.grid import load_grid
 
-HELLO_EVERY_S = 0.5
 AHEAD_TICKS = 2  # buffer neighbour messages at most this far ahead; further ones are dropped
 
 
-class Node:
+class Node(Role):
     """A distributor's tick loop: obs(t) -> act and publish -> neighbours' values -> learn t-1.
 
     Membership: a neighbour takes part from the first tick it is heard at and until its last
     liveliness token goes; each update averages over the neighbours that reported for that tick,
-    so F follows the live neighbours (SPEC section 5). A node started late, or restarted, joins at
-    whatever tick the plant is at, with the table of its checkpoint if it has one.
+    so F follows the live neighbours (docs/model.md section 5). A node started late, or restarted,
+    joins at whatever tick the plant is at, with the table of its checkpoint if it has one.
     """
 
+    ROLE = "node"
+
     def __init__(self, svc: Service, rc: RunConfig, name: str) -> None:
-        self.svc, self.rc, self.name = svc, rc, name
-        self.keys = svc.keys
-        self.grid = load_grid(rc.grid)
-        self.i = self.grid.node_index(name)
-        self.p = rc.experiment.protocol
-        g, i = self.grid, self.i
+        super().__init__(svc, rc, name, f"node-{name}")
+        self.name = name
+        g = self.grid = load_grid(rc.grid_file)
+        i = self.i = g.node_index(name)
         self.n = g.n_dist
+        self.timeline = Timeline(rc.experiment.protocol, rc.experiment.learning)
         self.neighbours = tuple(g.distributors[j] for j in g.neighbours[i])
-        self.views = spaces.views(g).select(np.array([i]))
+        self.views = spaces.view_index(g).select(np.array([i]))
         self.lines = tuple(int(g.line_ids[li]) for li in self.views.line)
-        self.agents = TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], self.p.seed, [rc.trial],
-                                    rc.experiment.learning, self.p.learn_steps)
+        self.agents = TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], [rc.trial], self.timeline)
         self.need_r, self.need_v = needs_neighbours(rc.algorithm)
         self.n_states = int(g.n_states[i])
         self.outages = topology.for_grid(g, rc.experiment.outages)
         self._linked_at: tuple[int | None, set[str]] = (None, set())
-        self.alive: dict[str, set[str]] = {}
         self.member_from: dict[str, int] = {}  # neighbour -> first tick it takes part in
         self.obs: dict[int, wire.Obs] = {}
         self.nb: dict[int, dict[str, wire.Neighbour]] = {}
         self.grw: dict[int, float] = {}
         self.started = False
-        self.stopped = False
         self.t: int | None = None  # the tick being processed; None until the first observation
         self.updates = 0
         self.partial_ticks = 0
-        self.ckpt = Path(rc.checkpoint_dir) / f"node-{name}.ckpt" if rc.checkpoint_dir else None
-        self.restored_tick: int | None = None
         self.replay = False  # set when a new plant instance appears mid-run
-        if self.ckpt is not None:
-            got = checkpoint.guard(self.ckpt, self._ckpt_meta(), shapes={"q": self.agents.q.shape})
-            if got is not None:
-                self.agents.q[...] = got[0]["q"]
-                self.restored_tick = int(got[1]["tick"])
-                self.updates = int(got[1].get("updates", 0))
-
-    def _ckpt_meta(self) -> dict:
-        return {"role": "node", "id": self.name, "digest": self.rc.digest()}
+        self.s_prev: np.ndarray | None = None  # x_{t-1} and a_{t-1}: the transition the next update is of
+        self.a_prev: np.ndarray | None = None
+        self.restored_tick: int | None = None
+        got = self.ckpt.load(shapes={"q": self.agents.q.shape})
+        if got is not None:
+            self.agents.q[...] = got[0]["q"]
+            self.restored_tick = int(got[1]["tick"])
+            self.updates = int(got[1].get("updates", 0))
 
     def save_checkpoint(self) -> None:
-        """Write the table atomically (no-op without a checkpoint directory)."""
-        if self.ckpt is not None:
-            self.ckpt.parent.mkdir(parents=True, exist_ok=True)
-            checkpoint.save(self.ckpt, {"q": self.agents.q},
-                            {**self._ckpt_meta(), "tick": -1 if self.t is None else self.t, "updates": self.updates})
+        """Write the table atomically."""
+        self.ckpt.save({"q": self.agents.q}, tick=-1 if self.t is None else self.t, updates=self.updates)
 
     def q_sha256(self) -> str:
         """Digest of this node's table (float32 bytes, state-major)."""
@@ -95,78 +87,49 @@ class Node:
             return False
         return True
 
-    def _handle(self, item) -> None:
-        svc, t = self.svc, self.t
-        if item.tag == "alive":
-            try:
-                role, ident, inst = self.keys.parse_alive(item.key)
-            except wire.WireError:
-                return
-            live = self.alive.setdefault(f"{role}/{ident}", set())
-            if role == "plant" and not item.delete and t is not None and inst not in live:
-                # A restarted plant goes on from its checkpoint: follow it back to that tick.
-                self.replay = True
-                self.obs.clear()
-            (live.discard if item.delete else live.add)(inst)
-            if role == "node" and not live and ident in self.member_from:
-                del self.member_from[ident]
-                svc.log(t or 0, "neighbour-left", neighbour=ident)
-            return
-        if item.tag == "ctl":
-            m = svc.accept(item, wire.Control, "orchestrator")
-            if m is not None:
-                self.started = True
-                self.stopped = self.stopped or m.cmd == "stop"
-            return
-        if item.tag == "obs":
-            m = svc.accept(item, wire.Obs, "plant")
-            if m is None:
-                return
-            if not all(0 <= x < self.n_states for x in (m.state, m.state if m.act_state is None else m.act_state)):
-                svc.bad["bad-state"] += 1
-            elif m.tick > self.p.total_steps:
-                svc.bad["future"] += 1
-            elif t is not None and m.tick < t and not self.replay:
-                svc.bad["stale"] += 1
-            else:
-                # Any newer tick is kept: a node that fell behind (or just joined) catches up to it.
-                self.obs[m.tick] = m
-            return
-        if item.tag == "reward":
-            m = svc.accept(item, wire.GlobalReward, "plant")
-            if m is not None and self._in_window(m.tick):
-                self.grw[m.tick] = m.reward
-            return
-        if item.tag == "nb":
-            m = svc.accept(item, wire.Neighbour, "@key")
-            if m is None:
-                return
-            if m.sender not in self.neighbours:
-                svc.bad["unknown-sender"] += 1
-                return
-            if m.sender not in self.member_from and self.alive.get(f"node/{m.sender}"):
-                self.member_from[m.sender] = m.tick
-                if self.t is not None and m.tick > 0:
-                    svc.log(self.t, "neighbour-joined", neighbour=m.sender, first_tick=m.tick)
-            if t is not None and m.tick < t and not 0 < m.tick <= self.p.learn_steps:
-                return  # late, but no update ever needed it (tick 0, evaluation)
-            if self._in_window(m.tick):
-                self.nb.setdefault(m.tick, {})[m.sender] = m
+    def _on_member(self, c: Change) -> None:
+        if c.role == "plant" and c.new_instance and self.t is not None:
+            # A restarted plant goes on from its checkpoint: follow it back to that tick.
+            self.replay = True
+            self.obs.clear()
+        if c.role == "node" and c.gone and c.ident in self.member_from:
+            del self.member_from[c.ident]
+            self.svc.log(self.t or 0, "neighbour-left", neighbour=c.ident)
 
-    def _wait(self, ready, timeout: float | None) -> bool:
-        """Pump the inbox until ready() or timeout (None: until stopped); returns ready()."""
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while not ready():
-            if self.stopped:
-                return False
-            wait = 0.5 if deadline is None else deadline - time.monotonic()
-            if wait <= 0:
-                return ready()
-            item = self.svc.get(min(wait, 0.5))
-            if item is not None:
-                self._handle(item)
-        return True
+    def _on_ctl(self, m: wire.Control, key: str) -> None:
+        self.started = True
+        self.stopped = self.stopped or m.cmd == "stop"
 
+    def _on_obs(self, m: wire.Obs, key: str) -> None:
+        act_state = m.state if m.act_state is None else m.act_state
+        if not (0 <= m.state < self.n_states and 0 <= act_state < self.n_states):
+            self.svc.bad["bad-state"] += 1
+        elif m.tick > self.timeline.total:
+            self.svc.bad["future"] += 1
+        elif self.t is not None and m.tick < self.t and not self.replay:
+            self.svc.bad["stale"] += 1
+        else:
+            # Any newer tick is kept: a node that fell behind (or just joined) catches up to it.
+            self.obs[m.tick] = m
+
+    def _on_reward(self, m: wire.GlobalReward, key: str) -> None:
+        if self._in_window(m.tick):
+            self.grw[m.tick] = m.reward
+
+    def _on_neighbour(self, m: wire.Neighbour, key: str) -> None:
+        if m.sender not in self.neighbours:
+            self.svc.bad["unknown-sender"] += 1
+            return
+        if m.sender not in self.member_from and self.svc.members.alive(f"node/{m.sender}"):
+            self.member_from[m.sender] = m.tick
+            if self.t is not None and m.tick > 0:
+                self.svc.log(self.t, "neighbour-joined", neighbour=m.sender, first_tick=m.tick)
+        if self.t is not None and m.tick < self.t and not 0 < m.tick <= self.timeline.protocol.learn_steps:
+            return  # late, but no update ever needed it (tick 0, evaluation)
+        if self._in_window(m.tick):
+            self.nb.setdefault(m.tick, {})[m.sender] = m
+
+    # ---- who takes part --------------------------------------------------------------------------
     def _linked(self, tick: int) -> set[str]:
         """Neighbours joined to this node by a line in service at `tick` (scheduled outages)."""
         # Asked on every inbox item while waiting, so keep the answer of the last tick asked.
@@ -184,107 +147,137 @@ class Node:
         return [j for j in self.neighbours if j in linked and j in self.member_from and self.member_from[j] <= t]
 
     # ---- the run -------------------------------------------------------------------------------
-    def run(self) -> int:
-        """Announce, wait for peers, then follow the plant tick by tick; returns an exit code."""
-        try:
-            return self._run()
-        finally:
-            self.save_checkpoint()  # also on SIGTERM/SIGINT: nothing learned is lost
-
-    def _run(self) -> int:
+    def start(self) -> bool:
+        """Subscribe, announce, meet the orchestrator, the plant and every neighbour, join at the plant's tick."""
         svc, keys = self.svc, self.keys
-        svc.subscribe(keys.obs(self.name), "obs")
+        svc.route(keys.obs(self.name), wire.Obs, "plant", self._on_obs)
         if self.need_r or self.need_v:
             for j in self.neighbours:
-                svc.subscribe(keys.nb(j), "nb")
+                svc.route(keys.nb(j), wire.Neighbour, "@key", self._on_neighbour)
         if self.rc.algorithm == "global":
-            svc.subscribe(keys.reward, "reward")
-        svc.subscribe(keys.ctl, "ctl")
-        svc.watch_liveliness(keys.alive_all)
+            svc.route(keys.reward, wire.GlobalReward, "plant", self._on_reward)
+        svc.route(keys.ctl, wire.Control, "orchestrator", self._on_ctl)
+        svc.watch_members(self._on_member)
         svc.publisher(keys.req(self.name))
         svc.publisher(keys.nb(self.name))
         svc.announce()
-        # Ready once the orchestrator, the plant and every neighbour are seen: their subscriptions,
-        # declared before their tokens, are then known here, so nothing published from now is lost.
+        if not self._meet_peers():
+            return False
+        # Neighbours present at the start take part from tick 0.
+        for j in self.neighbours:
+            if svc.members.alive(f"node/{j}"):
+                self.member_from.setdefault(j, 0)
+        if not self._wait_or_give_up(lambda: bool(self.obs), "the first observation from the plant"):
+            return False
+        self.t = max(self.obs)  # a late joiner starts at the plant's newest tick
+        if self.t > 0:
+            svc.log(self.t, "joined")
+        return True
+
+    def _meet_peers(self) -> bool:
+        """Say ready once the orchestrator, the plant and every neighbour are seen, until the run starts.
+
+        Their subscriptions, declared before their tokens, are then known here, so nothing published
+        from now on is lost.
+        """
+        svc = self.svc
         needed = ["orchestrator/orchestrator", "plant/plant", *(f"node/{j}" for j in self.neighbours)]
-        last = 0.0
-        said_ready = False
-        while True:
-            if self.stopped:
-                return 0
-            if all(self.alive.get(k) for k in needed):
+        deadline, last, said_ready = time.monotonic() + self.rc.give_up_s, 0.0, False
+        while not self.stopped:
+            if svc.members.all_alive(needed):
                 if not said_ready and self.restored_tick is not None:
                     svc.log(0, "restore", checkpoint_tick=self.restored_tick, updates=self.updates,
                             q_sha256=self.q_sha256())
                 if not said_ready or time.monotonic() - last > HELLO_EVERY_S:
-                    svc.log(0, "ready", digest=self.rc.digest(), instance=svc.instance)
+                    self.hello(0, "ready")
                     said_ready, last = True, time.monotonic()
                 if self.started or self.obs:
-                    break
-            item = svc.get(0.05)
-            if item is not None:
-                self._handle(item)
-        # Neighbours present at the start take part from tick 0.
-        for j in self.neighbours:
-            if self.alive.get(f"node/{j}"):
-                self.member_from.setdefault(j, 0)
-        if not self._wait(lambda: bool(self.obs), None):
-            return 0
-        self.t = max(self.obs)  # a late joiner starts at the plant's newest tick
-        if self.t > 0:
-            svc.log(self.t, "joined")
-        s_prev = a_prev = None
+                    return True
+            if time.monotonic() > deadline:
+                missing = [w for w in needed if not svc.members.alive(w)]
+                raise RunError(f"node {self.name}: no start after {self.rc.give_up_s:g} s"
+                               + (f" (never saw {', '.join(missing)})" if missing else "")
+                               + "; start every process of the run with the same --run-id and --connect")
+            svc.pump(0.05)
+        return False
+
+    def _wait_or_give_up(self, ready, what: str) -> bool:
+        """wait() for `what` up to the run's give-up time; RunError if it never comes (False if stopped)."""
+        if self.wait(ready, self.rc.give_up_s):
+            return True
+        if self.stopped:
+            return False
+        raise RunError(f"node {self.name}: no {what} for {self.rc.give_up_s:g} s at tick {self.t}; "
+                       f"is the plant (or the orchestrator) alive? restart it with its argv from pids.json")
+
+    def _next_observation(self) -> wire.Obs | None:
+        """The observation to act on next (following a plant that skipped ahead or went back), or None if stopped."""
+        if not self._wait_or_give_up(lambda t=self.t: any(k >= t or self.replay for k in self.obs),
+                                     f"observation of tick {self.t} or later"):
+            return None
+        t = max(self.obs)
+        if t != self.t:
+            # The plant went on without us (we lagged or were held), or a restarted plant went
+            # back to its checkpoint: no transition spans the jump.
+            self.svc.log(t, "rewind" if t < self.t else "skipped", ticks=t - self.t)
+            self.s_prev = self.a_prev = None
+            self.t = t
+        self.replay = False
+        learning = self.s_prev is not None and self.timeline.learns(t - 1)
+        if self.rc.algorithm == "global" and learning and not self._wait_or_give_up(
+                lambda: t in self.grw, f"global reward of tick {t}"):
+            return None
+        return self.obs.pop(t)
+
+    def _act(self, o: wire.Obs) -> tuple[np.ndarray | None, np.ndarray | None, float]:
+        """Act from the observation and publish the request and V(x'); returns (s_act, a, V(x'))."""
+        keys, t = self.keys, o.tick
+        s_next = np.array([[o.state]])
+        s_reset = None if o.act_state is None else np.array([[o.act_state]])
+        a, v = act_and_value(self.agents, t, s_next, s_reset, o.final)
+        if a is not None:
+            req = spaces.requests(self.views, a)[0]
+            self.svc.put(keys.req(self.name), wire.Request(keys.run, t, self.name, lines=self.lines,
+                                                           requests=tuple(int(x) for x in req)))
+        v_next = float(v[0, 0])
+        self.svc.put(keys.nb(self.name), wire.Neighbour(keys.run, t, self.name, value=v_next, reward=o.reward))
+        return (s_next if s_reset is None else s_reset), a, v_next
+
+    def ticks(self) -> None:
+        """Follow the plant tick by tick until the final observation or a stop."""
         every = self.rc.checkpoint_every
         while True:
-            if not self._wait(lambda t=self.t: any(k >= t or self.replay for k in self.obs), None):
-                break
-            t = max(self.obs)
-            if t != self.t:
-                # The plant went on without us (we lagged or were held), or a restarted plant went
-                # back to its checkpoint: no transition spans the jump.
-                svc.log(t, "rewind" if t < self.t else "skipped", ticks=t - self.t)
-                s_prev = a_prev = None
-                self.t = t
-            self.replay = False
-            need_grw = self.rc.algorithm == "global" and s_prev is not None and t - 1 < self.p.learn_steps
-            if need_grw and not self._wait(lambda t=t: t in self.grw, None):
-                break
-            o = self.obs.pop(t)
-            s = np.array([[o.state]])
-            if o.final:
-                v = self.agents.values(s)
-                a = None
-            else:
-                s_act = s if o.act_state is None else np.array([[o.act_state]])
-                a, v_act = self.agents.act(t, s_act)
-                v = v_act if o.act_state is None else self.agents.values(s)
-                req = spaces.requests(self.views, a)[0]
-                svc.put(keys.req(self.name), wire.Request(keys.run, t, self.name, lines=self.lines,
-                                                          requests=tuple(int(x) for x in req)))
-            svc.put(keys.nb(self.name), wire.Neighbour(keys.run, t, self.name, value=float(v[0, 0]),
-                                                       reward=o.reward))
-            if s_prev is not None and t - 1 < self.p.learn_steps and o.reward is not None:
-                self._learn(t, o, float(v[0, 0]), s_prev, a_prev)
+            o = self._next_observation()
+            if o is None:
+                return
+            t = o.tick
+            s_act, a, v_next = self._act(o)
+            if self.s_prev is not None and self.timeline.learns(t - 1) and o.reward is not None:
+                self._learn(t, o.reward, v_next)
             self.obs = {k: m for k, m in self.obs.items() if k > t}
             self.nb = {k: m for k, m in self.nb.items() if k > t}
             self.grw = {k: m for k, m in self.grw.items() if k > t}
             if o.final:
-                break
-            s_prev, a_prev = s_act, a
+                return
+            self.s_prev, self.a_prev = s_act, a
             self.t = t + 1
             if every and self.t % every == 0:
                 self.save_checkpoint()
                 # What a restart must get back: a restore event repeats this digest.
-                svc.log(self.t, "checkpoint", q_sha256=self.q_sha256())
-        svc.log(self.t, "bye", q_sha256=self.q_sha256(), updates=self.updates, partial_ticks=self.partial_ticks,
-                bad=dict(svc.bad), cpu_s=cpu_seconds(), main_thread_cpu_s=thread_cpu_seconds())
+                self.svc.log(self.t, "checkpoint", q_sha256=self.q_sha256())
+
+    def stop(self) -> int:
+        """Bye, with the table's digest, the update counts, the bad messages and the CPU used."""
+        self.svc.log(self.t or 0, "bye", q_sha256=self.q_sha256(), updates=self.updates,
+                     partial_ticks=self.partial_ticks, bad=dict(self.svc.bad), cpu_s=cpu_seconds(),
+                     main_thread_cpu_s=thread_cpu_seconds())
         return 0
 
-    def _learn(self, t: int, o: wire.Obs, v_own: float, s_prev, a_prev) -> None:
+    def _learn(self, t: int, r_own: float, v_own: float) -> None:
         """Update Q[x_{t-1}, a_{t-1}] once the neighbour terms of tick t are here (or time out)."""
         if self.need_r or self.need_v:
-            complete = self._wait(lambda: all(j in self.nb.get(t, {}) for j in self._expected(t)),
-                                  self.rc.tick_timeout_s)
+            complete = self.wait(lambda: all(j in self.nb.get(t, {}) for j in self._expected(t)),
+                                 self.rc.tick_timeout_s)
             if not complete:
                 self.partial_ticks += 1
                 self.svc.log(t, "timeout", missing=[j for j in self._expected(t) if j not in self.nb.get(t, {})])
@@ -294,7 +287,7 @@ class Node:
         wr, wv = weight_rows(self.rc.algorithm, self.i, [self.grid.node_index(j) for j in got], self.n)
         r_vec = np.zeros((1, self.n))
         v_vec = np.zeros((1, self.n))
-        r_vec[0, self.i], v_vec[0, self.i] = o.reward, v_own
+        r_vec[0, self.i], v_vec[0, self.i] = r_own, v_own
         for j, m in got.items():
             k = self.grid.node_index(j)
             r_vec[0, k] = m.reward if m.reward is not None else 0.0
@@ -304,15 +297,10 @@ class Node:
         else:
             reward_term = weighted_sum(wr[None, None, :], r_vec)
         value_term = weighted_sum(wv[None, None, :], v_vec)
-        self.agents.learn(t - 1, s_prev, a_prev, reward_term, value_term)
+        self.agents.learn(t - 1, self.s_prev, self.a_prev, reward_term, value_term)
         self.updates += 1
 
 
 def main(tc: TransportConfig, rc: RunConfig, name: str) -> int:
     """Run one distributor of a distributed run (`dvf node --id NAME`)."""
-    install_signal_handlers()
-    try:
-        with Service(tc, rc.run_id, "node", name) as svc:
-            return run_profiled(Node(svc, rc, name).run, f"node-{name}")
-    except Stop:
-        return 0
+    return serve(lambda svc: Node(svc, rc, name), tc, rc, "node", name, f"node-{name}")

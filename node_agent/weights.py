@@ -1,23 +1,8 @@
-"""The four algorithms as pairs of weight matrices (WR on rewards, WV on values), SPEC section 5."""
+"""The four algorithms as pairs of weight matrices (WR on rewards, WV on values), docs/model.md section 5."""
 
 from __future__ import annotations
 
 import numpy as np
-
-ALGORITHMS = ("global", "local", "dreward", "dvf")
-ALGORITHM_NAMES = {
-    "global": "Global reward",
-    "local": "Local",
-    "dreward": "Dist. reward",
-    "dvf": "Dist. value fn",
-}
-
-
-def check_algorithm(name: str) -> str:
-    """The algorithm name, or ValueError naming the choices."""
-    if name not in ALGORITHMS:
-        raise ValueError(f"unknown algorithm {name!r}; choose from {', '.join(ALGORITHMS)}")
-    return name
 
 
 def average_row(i: int, live_neighbours, n_nodes: int) -> np.ndarray:
@@ -30,15 +15,17 @@ def average_row(i: int, live_neighbours, n_nodes: int) -> np.ndarray:
 
 def weight_rows(algorithm: str, i: int, live_neighbours, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
     """Row i of (WR, WV) for an algorithm; all a node ever needs of the two matrices."""
-    check_algorithm(algorithm)
     eye = np.zeros(n_nodes)
     eye[i] = 1.0
     if algorithm == "global":
         return np.ones(n_nodes), eye
     if algorithm == "local":
         return eye, eye.copy()
-    f = average_row(i, live_neighbours, n_nodes)
-    return (f, eye) if algorithm == "dreward" else (eye, f)
+    if algorithm == "dreward":
+        return average_row(i, live_neighbours, n_nodes), eye
+    if algorithm == "dvf":
+        return eye, average_row(i, live_neighbours, n_nodes)
+    raise ValueError(f"unknown algorithm {algorithm!r} (dvf.config.ALGORITHMS lists the four)")
 
 
 def weight_matrices(algorithm: str, adjacency: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -9,12 +9,13 @@ from pathlib import Path
 
 import numpy as np
 
-from dvf import checkpoint, wire
-from dvf.service import Service, Stop, cpu_seconds, install_signal_handlers
+from dvf import wire
+from dvf.config import RunConfig
+from dvf.membership import Change
+from dvf.results import record, write_summary
+from dvf.service import Role, RunError, Service, cpu_seconds, serve
+from dvf.ticks import Timeline
 from dvf.transport import TransportConfig
-from orchestrator.config import RunConfig
-from orchestrator.engine import RunSpec
-from orchestrator.experiment import record, write_summary
 from plant.grid import load_grid
 
 WINDOW = 256  # ticks the plant may run ahead of the last cost the orchestrator has logged
@@ -22,7 +23,7 @@ BYE_TIMEOUT_S = 5.0
 RESEND_AFTER_S = 3.0  # s without progress before asking the plant to resend costs
 
 
-class OrchestratorError(RuntimeError):
+class OrchestratorError(RunError):
     """A run that cannot go on; the message names the cause and the fix."""
 
 
@@ -32,7 +33,6 @@ class EventLog:
     def __init__(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.f = path.open("a", buffering=1)
-        self.t0 = time.time()
 
     def write(self, event: str, **data) -> None:
         """Append one event with a wall-clock timestamp."""
@@ -43,199 +43,191 @@ class EventLog:
         self.f.close()
 
 
-class Orchestrator:
+class Orchestrator(Role):
     """Admits the plant and every node, then paces the plant and records each tick's cost."""
 
+    ROLE = "orchestrator"
+
     def __init__(self, svc: Service, rc: RunConfig, out_dir: Path, progress: bool) -> None:
-        self.svc, self.rc, self.out = svc, rc, out_dir
-        self.keys = svc.keys
-        self.grid = load_grid(rc.grid)
-        self.p = rc.experiment.protocol
+        super().__init__(svc, rc, "orchestrator", "orchestrator")
+        self.out = out_dir
+        self.grid = load_grid(rc.grid_file)
+        self.timeline = Timeline(rc.experiment.protocol, rc.experiment.learning)
         self.names = self.grid.distributors
+        self.need = {"plant/plant", *(f"node/{n}" for n in self.names)}
         self.events = EventLog(out_dir / "events.jsonl")
         self.progress = progress
         self.ready: dict[str, str] = {}  # "role/id" -> instance
         self.byes: dict[str, dict] = {}
-        self.plant_instances: set[str] = set()
         self.granted = 0
-        self.costs: np.ndarray | None = None
-        self.ckpt = Path(rc.checkpoint_dir) / "orchestrator.ckpt" if rc.checkpoint_dir else None
-        self.bad_reports: dict[str, dict] = {}
+        self.costs = np.full(self.timeline.total, np.nan)
+        self.taking_costs = False  # costs count from the start of the ticks to the stop
+        self.held: list[tuple[int, list[str]]] = []
+        self.done = 0  # ticks whose cost is in, from tick 0 without a gap
+        self.wall_s = 0.0
 
-    def _ckpt_meta(self) -> dict:
-        return {"role": "orchestrator", "id": "orchestrator", "digest": self.rc.digest()}
-
+    # ---- checkpoints -----------------------------------------------------------------------------
     def save_checkpoint(self) -> None:
-        """Write the costs gathered so far and the grant (no-op without a directory or before start)."""
-        if self.ckpt is None or self.costs is None:
-            return
-        self.ckpt.parent.mkdir(parents=True, exist_ok=True)
-        checkpoint.save(self.ckpt, {"costs": self.costs}, {**self._ckpt_meta(), "granted": self.granted})
+        """Write the costs gathered so far and the grant (nothing before the ticks start)."""
+        if self.taking_costs or self.done:
+            self.ckpt.save({"costs": self.costs}, granted=self.granted)
 
-    def _restore(self, costs: np.ndarray) -> int | None:
-        """Costs and grant of a run this orchestrator already started; returns the grant or None."""
-        if self.ckpt is None:
-            return None
-        got = checkpoint.guard(self.ckpt, self._ckpt_meta(), shapes={"costs": costs.shape})
+    def _restore(self) -> bool:
+        """Costs and grant of a run this orchestrator already started; whether there was one."""
+        got = self.ckpt.load(shapes={"costs": self.costs.shape})
         if got is None:
-            return None
-        costs[...] = got[0]["costs"]
+            return False
+        self.costs[...] = got[0]["costs"]
         self.granted = int(got[1]["granted"])
         self.events.write("restore", who="orchestrator/orchestrator", granted=self.granted,
-                          ticks=int(np.count_nonzero(~np.isnan(costs))))
-        return self.granted
+                          ticks=int(np.count_nonzero(~np.isnan(self.costs))))
+        return True
 
-    @property
-    def plant_alive(self) -> bool:
-        """Whether a plant instance holds a liveliness token now."""
-        return bool(self.plant_instances)
-
+    # ---- inbox ---------------------------------------------------------------------------------
     def _ctl(self, cmd: str, until: int) -> None:
         self.svc.put(self.keys.ctl, wire.Control(self.keys.run, 0, "orchestrator", cmd=cmd, until=until,
                                                  expected=self.names))
 
-    def _handle(self, item, costs: np.ndarray | None = None, held: list | None = None) -> None:
-        svc, ev = self.svc, self.events
-        if item.tag == "alive":
-            try:
-                role, ident, inst = self.keys.parse_alive(item.key)
-            except wire.WireError:
-                return
-            ev.write("leave" if item.delete else "join", role=role, id=ident, instance=inst)
-            if role == "plant":
-                live = self.plant_instances
-                (live.discard if item.delete else live.add)(inst)
-            return
-        if item.tag == "log":
-            m = svc.accept(item, wire.Log, "@key")
-            if m is None:
-                return
-            who = "/".join(item.key.split("/")[-2:])
-            if m.event == "ready":
-                digest = m.data.get("digest")
-                if digest != self.rc.digest():
-                    raise OrchestratorError(
-                        f"{who} runs a different configuration (digest {digest}, mine {self.rc.digest()}); "
-                        f"start every process with the same --grid, --algorithm, --seed, --trial, steps and --run-id")
-                inst = str(m.data.get("instance"))
-                if self.ready.get(who) != inst:
-                    ev.write("ready", who=who, instance=inst)
-                    if who == "plant/plant" and self.granted:
-                        self._ctl("grant", self.granted)  # a restarted plant needs its grant again
-                self.ready[who] = inst
-            else:
-                if m.event == "bye":
-                    self.byes[who] = m.data
-                # A sender's data never overrides the record's own fields.
-                ev.write(m.event, who=who, tick=m.tick,
-                         **{k: v for k, v in m.data.items() if k not in ("time", "event", "who", "tick")})
-            return
-        if item.tag == "cost":
-            m = svc.accept(item, wire.Cost, "plant")
-            if m is None:
-                return
-            if costs is not None and 0 <= m.tick and m.tick + len(m.costs) <= costs.size:
-                costs[m.tick : m.tick + len(m.costs)] = m.costs
-                for k, c in enumerate(m.costs):
-                    t = m.tick + k
-                    who = m.held.get(str(t))
-                    ev.write("cost", tick=t, cost=c, **({"held": who} if who else {}))
-                    if who and held is not None:
-                        held.append((t, who))
+    def _on_member(self, c: Change) -> None:
+        self.events.write("join" if c.joined else "leave", role=c.role, id=c.ident, instance=c.instance)
 
-    def run(self) -> int:
-        """Admit, run every tick, collect byes, write summary.json; returns an exit code."""
-        svc, keys, total = self.svc, self.keys, self.p.total_steps
-        svc.subscribe(keys.cost, "cost")
-        svc.subscribe(keys.log_all, "log")
-        svc.watch_liveliness(keys.alive_all)
+    def _on_log(self, m: wire.Log, key: str) -> None:
+        who = "/".join(key.split("/")[-2:])
+        if m.event == "ready":
+            self._on_ready(who, m.data)
+            return
+        if m.event == "bye":
+            self.byes[who] = m.data
+        # A sender's data never overrides the record's own fields.
+        self.events.write(m.event, who=who, tick=m.tick,
+                          **{k: v for k, v in m.data.items() if k not in ("time", "event", "who", "tick")})
+
+    def _on_ready(self, who: str, data: dict) -> None:
+        digest = data.get("digest")
+        if digest != self.rc.digest:
+            raise OrchestratorError(
+                f"{who} runs a different configuration (digest {digest}, mine {self.rc.digest}); "
+                f"start every process with the same --grid, --algorithm, --seed, --trial, steps and --run-id")
+        inst = str(data.get("instance"))
+        if self.ready.get(who) != inst:
+            self.events.write("ready", who=who, instance=inst)
+            if who == "plant/plant" and self.granted:
+                self._ctl("grant", self.granted)  # a restarted plant needs its grant again
+        self.ready[who] = inst
+
+    def _on_cost(self, m: wire.Cost, key: str) -> None:
+        if not self.taking_costs or m.tick + len(m.costs) > self.costs.size:
+            return
+        self.costs[m.tick : m.tick + len(m.costs)] = m.costs
+        for k, c in enumerate(m.costs):
+            t = m.tick + k
+            who = m.held.get(str(t))
+            self.events.write("cost", tick=t, cost=c, **({"held": who} if who else {}))
+            if who:
+                self.held.append((t, who))
+
+    # ---- the run -------------------------------------------------------------------------------
+    def start(self) -> bool:
+        """Admit every process (or carry on from the checkpoint), then start or re-grant the plant."""
+        svc, keys, p = self.svc, self.keys, self.rc.experiment.protocol
+        svc.route(keys.cost, wire.Cost, "plant", self._on_cost)
+        svc.route(keys.log_all, wire.Log, "@key", self._on_log)
+        svc.watch_members(self._on_member)
         svc.publisher(keys.ctl)
         svc.announce()
         self.events.write("run", run=keys.run, grid=self.grid.name, algorithm=self.rc.algorithm,
-                          trial=self.rc.trial, seed=self.p.seed, learn_steps=self.p.learn_steps,
-                          eval_steps=self.p.eval_steps, digest=self.rc.digest())
-        need = {"plant/plant", *(f"node/{n}" for n in self.names)}
-        costs = np.full(total, np.nan)
-        restored = self._restore(costs)
-        deadline = time.monotonic() + self.rc.start_timeout_s
-        while restored is None and not need <= set(self.ready):
-            left = deadline - time.monotonic()
-            if left <= 0:
-                missing = sorted(need - set(self.ready))
-                raise OrchestratorError(f"still waiting for {', '.join(missing)} after {self.rc.start_timeout_s:g} s; "
-                                        f"start them with the same --run-id {keys.run} and --connect to this process")
-            item = svc.get(min(left, 0.5))
-            if item is not None:
-                self._handle(item)
-        t0 = time.perf_counter()
-        if restored is None:
-            self.granted = granted = min(total, WINDOW)
-            self._ctl("start", granted)
-            self.events.write("phase", phase="learn" if self.p.learn_steps else "eval", tick=0)
+                          trial=self.rc.trial, seed=p.seed, learn_steps=p.learn_steps,
+                          eval_steps=p.eval_steps, digest=self.rc.digest)
+        restored = self._restore()
+        if not restored and not self.wait(lambda: self.need <= set(self.ready), self.rc.start_timeout_s):
+            missing = sorted(self.need - set(self.ready))
+            raise OrchestratorError(f"still waiting for {', '.join(missing)} after {self.rc.start_timeout_s:g} s; "
+                                    f"start them with the same --run-id {keys.run} and --connect to this process")
+        self.taking_costs = True
+        if restored:
+            self._ctl("grant", self.granted)  # carry on: the plant and nodes already run (or restore too)
         else:
-            granted = self.granted  # carry on: the plant and nodes already run (or restore too)
-            self._ctl("grant", granted)
-        self.costs = costs
-        held: list = []
-        done = 0
+            self.granted = min(self.timeline.total, WINDOW)
+            self._ctl("start", self.granted)
+            self.events.write("phase", phase=self.timeline.phase(0), tick=0)
+        return True
+
+    def _advance(self, bar) -> bool:
+        """Take in the costs that arrived: grant more, log the phase, checkpoint; whether any tick completed."""
+        total, learn = self.timeline.total, self.rc.experiment.protocol.learn_steps
+        new_done = self.done
+        while new_done < total and not np.isnan(self.costs[new_done]):
+            new_done += 1
+        if new_done == self.done:
+            return False
+        if self.done < learn <= new_done:
+            self.events.write("phase", phase="eval", tick=learn)
+        bar.update(new_done - self.done)
+        prev, self.done = self.done, new_done
+        if self.granted < total and self.granted - self.done < WINDOW // 2:
+            self.granted = min(total, self.done + WINDOW)
+            self._ctl("grant", self.granted)
+        every = self.rc.checkpoint_every
+        if every and self.done // every > prev // every:
+            self.save_checkpoint()
+        return True
+
+    def ticks(self) -> None:
+        """Pace the plant until every tick's cost is in; ask for lost costs, give up on a run that stalls."""
+        total, svc = self.timeline.total, self.svc
         bar = _bar(total, self.progress, f"{self.grid.name}/{self.rc.algorithm}")
-        # A cut link can freeze zenoh's receive threads for up to 10 s (its socket linger), so give
-        # up only well after that; before, ask the plant for costs that may have been lost.
-        stall = max(30.0, 3 * self.rc.tick_timeout_s)
+        t0 = time.perf_counter()
         last_progress = last_resend = time.monotonic()
-        while done < total:
-            item = svc.get(0.5)
-            if item is not None:
-                self._handle(item, costs, held)
-            new_done = done
-            while new_done < total and not np.isnan(costs[new_done]):
-                new_done += 1
-            if new_done > done:
-                if done < self.p.learn_steps <= new_done:
-                    self.events.write("phase", phase="eval", tick=self.p.learn_steps)
-                bar.update(new_done - done)
-                prev, done = done, new_done
+        while self.done < total:
+            svc.pump(0.5)
+            if self._advance(bar):
                 last_progress = time.monotonic()
-                if granted < total and granted - done < WINDOW // 2:
-                    self.granted = granted = min(total, done + WINDOW)
-                    self._ctl("grant", granted)
-                every = self.rc.checkpoint_every
-                if every and done // every > prev // every:
-                    self.save_checkpoint()
                 continue
             now = time.monotonic()
-            if now - max(last_progress, last_resend) > RESEND_AFTER_S and self.plant_alive:
+            plant_alive = svc.members.alive("plant/plant")
+            if now - max(last_progress, last_resend) > RESEND_AFTER_S and plant_alive:
                 last_resend = now
-                self._ctl("resend", done)
-                self.events.write("resend", tick=done)
-            if now - last_progress > stall:
-                if not self.plant_alive and time.monotonic() - last_progress < self.rc.start_timeout_s:
+                self._ctl("resend", self.done)
+                self.events.write("resend", tick=self.done)
+            if now - last_progress > self.rc.stall_s:
+                if not plant_alive and now - last_progress < self.rc.start_timeout_s:
                     continue  # the plant is gone: give it until the start timeout to come back
-                raise OrchestratorError(f"no tick completed for {stall:g} s (stuck at tick {done}); "
+                raise OrchestratorError(f"no tick completed for {self.rc.stall_s:g} s (stuck at tick {self.done}); "
                                         f"is the plant process alive? see events.jsonl")
         bar.close()
-        wall = time.perf_counter() - t0
+        self.wall_s = time.perf_counter() - t0
+
+    def stop(self) -> int:
+        """Tell every process to stop, collect their byes, write summary.json."""
+        total, wall = self.timeline.total, self.wall_s
+        self.taking_costs = False
         self._ctl("stop", total)
-        bye_deadline = time.monotonic() + BYE_TIMEOUT_S
-        while len(self.byes) < len(need) and time.monotonic() < bye_deadline:
-            item = svc.get(0.1)
-            if item is not None:
-                self._handle(item)
-        rec = record(self.grid.name, RunSpec(self.rc.algorithm, self.rc.trial), self.rc.experiment, costs)
+        self.wait(lambda: len(self.byes) >= len(self.need), BYE_TIMEOUT_S)
+        rec = record(self.grid.name, self.rc.algorithm, self.rc.trial, self.rc.experiment, self.costs)
         nodes = {w.split("/")[1]: d for w, d in self.byes.items() if w.startswith("node/")}
         bad = {w: d.get("bad", {}) for w, d in self.byes.items() if d.get("bad")}
-        if svc.bad:
-            bad["orchestrator/orchestrator"] = dict(svc.bad)
+        if self.svc.bad:
+            bad["orchestrator/orchestrator"] = dict(self.svc.bad)
         path = write_summary(self.out, self.rc.experiment, [rec], wall, extra={
-            "engine": "zenoh", "run_id": keys.run, "ticks_per_second": round(total / wall, 1) if wall else None,
-            "nodes": nodes, "held_ticks": len(held), "bad_messages": bad,
+            "engine": "zenoh", "run_id": self.keys.run, "ticks_per_second": round(total / wall, 1) if wall else None,
+            "nodes": nodes, "held_ticks": len(self.held), "bad_messages": bad,
             "tick_us": self.byes.get("plant/plant", {}).get("tick_us"),
             "cpu_seconds": {**{w: d.get("cpu_s") for w, d in self.byes.items()}, "orchestrator": cpu_seconds()}})
         self.events.write("done", ticks=total, wall_seconds=round(wall, 3), summary=str(path))
         if self.progress:
-            print(f"run {keys.run}: {total} ticks in {wall:.1f} s ({total / wall:,.0f} ticks/s), "
+            print(f"run {self.keys.run}: {total} ticks in {wall:.1f} s ({total / wall:,.0f} ticks/s), "
                   f"eval avg cost {rec.eval_avg_cost}, wrote {path}", file=sys.stderr)
         return 0
+
+    def run(self) -> int:
+        """The run; a run that cannot go on tells the plant and nodes to stop too."""
+        try:
+            return super().run()
+        except OrchestratorError:
+            self._ctl("stop", 0)  # let the plant and nodes exit too
+            raise
+        finally:
+            self.events.close()
 
 
 class LineProgress:
@@ -270,21 +262,6 @@ def _bar(total: int, show: bool, desc: str):
 
 
 def main(tc: TransportConfig, rc: RunConfig, out_dir: Path, progress: bool = True) -> int:
-    """Run the orchestrator of one distributed run (`dvf orchestrator`)."""
-    install_signal_handlers()
-    orch = None
-    try:
-        with Service(tc, rc.run_id, "orchestrator", "orchestrator") as svc:
-            orch = Orchestrator(svc, rc, out_dir, progress)
-            try:
-                return orch.run()
-            except OrchestratorError:
-                orch._ctl("stop", 0)  # let the plant and nodes exit too
-                raise
-            finally:
-                orch.save_checkpoint()
-    except Stop:
-        return 130
-    finally:
-        if orch is not None:
-            orch.events.close()
+    """Run the orchestrator of one distributed run (`dvf orchestrator`); 130 if stopped by a signal."""
+    return serve(lambda svc: Orchestrator(svc, rc, out_dir, progress), tc, rc, "orchestrator", "orchestrator",
+                 "orchestrator", stopped_code=130)

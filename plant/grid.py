@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -11,11 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-CONFIG_DIR = Path(os.environ.get("DVF_CONFIG_DIR", Path(__file__).resolve().parents[1] / "configs"))
+from dvf.config import CONFIG_DIR
+from dvf.errors import DvfError
+
 GRID_DIR = CONFIG_DIR / "grids"
 
 
-class GridError(ValueError):
+class GridError(DvfError, ValueError):
     """A grid file that cannot describe a valid circuit; the message names the entry and the fix."""
 
 
@@ -29,7 +32,7 @@ class LineKind(IntEnum):
 
 @dataclass(frozen=True)
 class Physics:
-    """Electrical constants of a grid (SPEC section 1)."""
+    """Electrical constants of a grid (docs/model.md section 1)."""
 
     provider_volt: float = 100.0  # V, voltage of a provider that gives none of its own
     r_load_ohm: float = 20.0  # ohm, load of a city that gives none of its own
@@ -61,7 +64,8 @@ class Grid:
     line_b: np.ndarray  # (L,) bus index of the other end
     line_level: np.ndarray  # (L,) default resistor level from the file (0 where unset)
     positions: dict[str, tuple[float, float]] = field(default_factory=dict)
-    source: str = "<memory>"
+    source: str = "<memory>"  # where the grid was read from
+    sha256: str = ""  # SHA-256 of the file's bytes ("" for a grid built in memory)
 
     # ---- sizes -------------------------------------------------------------------------------
     @property
@@ -116,7 +120,7 @@ class Grid:
         return out
 
     @cached_property
-    def views(self) -> np.ndarray:
+    def view_table(self) -> np.ndarray:
         """(V, 4) int array of views: owner distributor, line index, kind, other bus."""
         rows = []
         kinds = self.line_kind
@@ -150,7 +154,7 @@ class Grid:
     def n_states(self) -> np.ndarray:
         """(N,) local state count of each distributor (product of its lines' state counts)."""
         out = np.ones(self.n_dist, dtype=np.int64)
-        for owner, _li, kind, _other in self.views:
+        for owner, _li, kind, _other in self.view_table:
             out[owner] *= kind
         return out
 
@@ -158,7 +162,7 @@ class Grid:
     def n_actions(self) -> np.ndarray:
         """(N,) joint action count of each distributor (3 per line)."""
         out = np.ones(self.n_dist, dtype=np.int64)
-        for owner, *_ in self.views:
+        for owner, *_ in self.view_table:
             out[owner] *= 3
         return out
 
@@ -202,6 +206,7 @@ _REQUIRED = {"providers": ("id",), "cities": ("id", "v_des_volt"), "distributors
              "lines": ("id", "a", "b")}
 _PHYSICS_KEYS = {"provider_volt": float, "r_load_ohm": float, "r0_ohm": float, "n_levels": int,
                  "same_tol_volt": float}
+_NODE_SECTIONS = ("distributors", "cities", "providers")
 
 
 def resolve_grid_path(grid: str | os.PathLike) -> Path:
@@ -228,12 +233,30 @@ def load_grid(grid: str | os.PathLike) -> Grid:
     """Load and validate a grid by name or path; raises GridError with a one-line reason."""
     path = resolve_grid_path(grid)
     try:
-        doc = tomllib.loads(path.read_text())
+        raw = path.read_bytes()
+        doc = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise GridError(f"{path}: not UTF-8 text (byte {e.start}); save the grid file as UTF-8") from None
     except tomllib.TOMLDecodeError as e:
         raise GridError(f"{path}: not valid TOML ({e}); fix the syntax") from None
     except OSError as e:
         raise GridError(f"{path}: cannot read ({e.strerror})") from None
-    return grid_from_dict(doc, source=str(path))
+    return grid_from_dict(doc, source=str(path), sha256=hashlib.sha256(raw).hexdigest())
+
+
+def components(n: int, edges) -> list[int]:
+    """Connected-component label (a representative node) of each of n nodes joined by `edges` (union-find)."""
+    parent = list(range(n))
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for a, b in edges:
+        parent[find(int(a))] = find(int(b))
+    return [find(x) for x in range(n)]
 
 
 def _typed(src: str, where: str, k: str, v, want: type):
@@ -248,26 +271,24 @@ def _typed(src: str, where: str, k: str, v, want: type):
     return v
 
 
-def grid_from_dict(doc: dict, source: str = "<memory>") -> Grid:
-    """Validate a parsed grid document and build the Grid; raises GridError."""
-    src = source
-    extra = set(doc) - _TOP_KEYS
-    if extra:
-        raise GridError(f"{src}: unknown top-level key(s) {sorted(extra)}; allowed: {sorted(_TOP_KEYS)}")
+def _parse_physics(src: str, doc: dict) -> Physics:
     phys_doc = doc.get("physics", {})
     if not isinstance(phys_doc, dict):
         raise GridError(f"{src}: [physics] must be a table")
-    for k, v in phys_doc.items():
+    for k in phys_doc:
         if k not in _PHYSICS_KEYS:
             raise GridError(f"{src}: [physics]: unknown key '{k}'; allowed: {sorted(_PHYSICS_KEYS)}")
-        phys_doc[k] = _typed(src, "[physics]", k, v, _PHYSICS_KEYS[k])
-    physics = Physics(**phys_doc)
+    physics = Physics(**{k: _typed(src, "[physics]", k, v, _PHYSICS_KEYS[k]) for k, v in phys_doc.items()})
     for k in ("provider_volt", "r_load_ohm", "r0_ohm"):
         if not getattr(physics, k) > 0:
             raise GridError(f"{src}: [physics]: '{k}' must be > 0")
     if physics.n_levels < 2:
         raise GridError(f"{src}: [physics]: 'n_levels' must be at least 2")
+    return physics
 
+
+def _parse_entries(src: str, doc: dict) -> dict[str, list[dict]]:
+    """The [[providers]], [[cities]], [[distributors]] and [[lines]] tables, keys and types checked."""
     entries: dict[str, list[dict]] = {}
     for sect, keys in _ENTRY_KEYS.items():
         raw = doc.get(sect, [])
@@ -286,24 +307,33 @@ def grid_from_dict(doc: dict, source: str = "<memory>") -> Grid:
                     raise GridError(f"{src}: {where}: missing '{k}'")
             out.append({k: _typed(src, where, k, v, keys[k]) for k, v in e.items()})
         entries[sect] = out
+    for e in entries["cities"]:
+        if not e["v_des_volt"] > 0 or not e.get("r_load_ohm", 1.0) > 0:
+            raise GridError(f"{src}: [[cities]] id {e['id']!r}: 'v_des_volt' and 'r_load_ohm' must be > 0")
+    for e in entries["providers"]:
+        if not e.get("volt", 1.0) > 0:
+            raise GridError(f"{src}: [[providers]] id {e['id']!r}: 'volt' must be > 0")
+    return entries
 
-    names: dict[str, str] = {}
-    for sect in ("distributors", "cities", "providers"):
+
+def _node_kinds(src: str, entries: dict[str, list[dict]]) -> dict[str, str]:
+    """Node id -> "distributor" | "city" | "provider"; every id unique."""
+    kinds: dict[str, str] = {}
+    for sect in _NODE_SECTIONS:
         for e in entries[sect]:
-            if e["id"] in names:
-                raise GridError(f"{src}: [[{sect}]] id {e['id']!r}: duplicate id (also a {names[e['id']]}); "
+            if e["id"] in kinds:
+                raise GridError(f"{src}: [[{sect}]] id {e['id']!r}: duplicate id (also a {kinds[e['id']]}); "
                                 f"give every node a unique id")
-            names[e["id"]] = sect[:-1] if sect != "cities" else "city"
+            kinds[e["id"]] = sect[:-1] if sect != "cities" else "city"
     if not entries["distributors"]:
         raise GridError(f"{src}: no [[distributors]]; a grid needs at least one")
-    dists = tuple(e["id"] for e in entries["distributors"])
-    cities = tuple(e["id"] for e in entries["cities"])
-    provs = tuple(e["id"] for e in entries["providers"])
-    bus_names = dists + cities + provs
-    bus_of = {nm: i for i, nm in enumerate(bus_names)}
-    n_dist = len(dists)
+    return kinds
 
-    lines = sorted(entries["lines"], key=lambda e: e["id"])
+
+def _parse_lines(src: str, lines: list[dict], kinds: dict[str, str], bus_of: dict[str, int], n_dist: int,
+                 n_levels: int) -> tuple[list[int], list[int], list[int]]:
+    """(line_a, line_b, level) of the lines in ascending id: the distributor end first, each line checked."""
+    bus_names = list(bus_of)
     seen_ids: set[int] = set()
     seen_pairs: dict[frozenset, int] = {}
     attached: dict[str, int] = {}
@@ -321,7 +351,7 @@ def grid_from_dict(doc: dict, source: str = "<memory>") -> Grid:
         if a == b:
             raise GridError(f"{src}: {where}: joins {e['a']!r} to itself; a line needs two ends")
         if a >= n_dist and b >= n_dist:
-            raise GridError(f"{src}: {where}: joins {names[e['a']]} {e['a']!r} to {names[e['b']]} {e['b']!r}; "
+            raise GridError(f"{src}: {where}: joins {kinds[e['a']]} {e['a']!r} to {kinds[e['b']]} {e['b']!r}; "
                             f"every line must touch a distributor")
         if a >= n_dist:
             a, b = b, a  # the distributor end first
@@ -333,51 +363,55 @@ def grid_from_dict(doc: dict, source: str = "<memory>") -> Grid:
         if b >= n_dist:
             other = bus_names[b]
             if other in attached:
-                raise GridError(f"{src}: {where}: {names[other]} {other!r} is on two lines "
+                raise GridError(f"{src}: {where}: {kinds[other]} {other!r} is on two lines "
                                 f"(also id {attached[other]}); a provider or city hangs on exactly one distributor")
             attached[other] = e["id"]
         lv = e.get("level", 0)
-        if not 0 <= lv < physics.n_levels:
-            raise GridError(f"{src}: {where}: resistor level {lv} out of range; use 0..{physics.n_levels - 1}")
+        if not 0 <= lv < n_levels:
+            raise GridError(f"{src}: {where}: resistor level {lv} out of range; use 0..{n_levels - 1}")
         line_a.append(a)
         line_b.append(b)
         level.append(lv)
-    for nm in cities + provs:
+    for nm in bus_names[n_dist:]:
         if nm not in attached:
-            raise GridError(f"{src}: {names[nm]} {nm!r} is on no line; connect it to one distributor")
-    touched = set(line_a) | {b for b in line_b if b < n_dist}
+            raise GridError(f"{src}: {kinds[nm]} {nm!r} is on no line; connect it to one distributor")
+    return line_a, line_b, level
+
+
+def _check_connectivity(src: str, dists: tuple[str, ...], n_bus: int, n_prov: int, line_a: list[int],
+                        line_b: list[int]) -> None:
+    """Every distributor on a line, and every connected component fed by a provider (else the solve is singular)."""
+    touched = set(line_a) | {b for b in line_b if b < len(dists)}
     for i, nm in enumerate(dists):
         if i not in touched:
             raise GridError(f"{src}: distributor {nm!r} is on no line; connect it or remove it")
-
-    # Every connected component needs a provider, else the conductance matrix is singular.
-    parent = list(range(len(bus_names)))
-
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for a, b in zip(line_a, line_b, strict=True):
-        parent[find(a)] = find(b)
-    fed = {find(bus_of[p]) for p in provs}
-    for nm in dists:
-        if find(bus_of[nm]) not in fed:
-            comp = sorted(n for n in dists if find(bus_of[n]) == find(bus_of[nm]))
-            raise GridError(f"{src}: distributors {', '.join(comp)} form a component with no provider; "
+    comp = components(n_bus, zip(line_a, line_b, strict=True))
+    fed = {comp[p] for p in range(n_bus - n_prov, n_bus)}
+    for i in range(len(dists)):
+        if comp[i] not in fed:
+            group = sorted(n for k, n in enumerate(dists) if comp[k] == comp[i])
+            raise GridError(f"{src}: distributors {', '.join(group)} form a component with no provider; "
                             f"connect them to the rest or add a [[providers]] entry")
 
-    for e in entries["cities"]:
-        if not e["v_des_volt"] > 0 or not e.get("r_load_ohm", 1.0) > 0:
-            raise GridError(f"{src}: [[cities]] id {e['id']!r}: 'v_des_volt' and 'r_load_ohm' must be > 0")
 
-    pos = {e["id"]: (float(e["xy"][0]), float(e["xy"][1]))
-           for sect in ("distributors", "cities", "providers") for e in entries[sect] if "xy" in e}
+def grid_from_dict(doc: dict, source: str = "<memory>", sha256: str = "") -> Grid:
+    """Validate a parsed grid document and build the Grid; raises GridError."""
+    src = source
+    extra = set(doc) - _TOP_KEYS
+    if extra:
+        raise GridError(f"{src}: unknown top-level key(s) {sorted(extra)}; allowed: {sorted(_TOP_KEYS)}")
+    physics = _parse_physics(src, doc)
+    entries = _parse_entries(src, doc)
+    kinds = _node_kinds(src, entries)
+    dists, cities, provs = (tuple(e["id"] for e in entries[s]) for s in _NODE_SECTIONS)
+    bus_of = {nm: i for i, nm in enumerate(dists + cities + provs)}
+    lines = sorted(entries["lines"], key=lambda e: e["id"])
+    line_a, line_b, level = _parse_lines(src, lines, kinds, bus_of, len(dists), physics.n_levels)
+    _check_connectivity(src, dists, len(bus_of), len(provs), line_a, line_b)
     name = doc.get("name", Path(source).stem)
     desc = doc.get("description", "")
-    if not isinstance(name, str) or not isinstance(desc, str):
-        raise GridError(f"{src}: 'name' and 'description' must be strings")
+    if not isinstance(name, str) or not isinstance(desc, str) or not name:
+        raise GridError(f"{src}: 'name' and 'description' must be strings, the name not empty")
     return Grid(
         name=name,
         description=desc,
@@ -394,6 +428,8 @@ def grid_from_dict(doc: dict, source: str = "<memory>") -> Grid:
         line_a=np.array(line_a, dtype=np.int64),
         line_b=np.array(line_b, dtype=np.int64),
         line_level=np.array(level, dtype=np.int64),
-        positions=pos,
+        positions={e["id"]: (float(e["xy"][0]), float(e["xy"][1]))
+                   for sect in _NODE_SECTIONS for e in entries[sect] if "xy" in e},
         source=source,
+        sha256=sha256,
     )

@@ -157,7 +157,7 @@ def kcl_residual_a(c: Circuit, level: np.ndarray, v_bus: np.ndarray) -> np.ndarr
     return out
 
 
-def line_views(view_line: np.ndarray, n_lines: int) -> np.ndarray:
+def views_on_line(view_line: np.ndarray, n_lines: int) -> np.ndarray:
     """(L, 2) the views (requests) that act on each line; the view count V pads a missing second."""
     out = np.full((n_lines, 2), view_line.size, dtype=np.int64)
     for v, li in enumerate(view_line.tolist()):
@@ -165,13 +165,13 @@ def line_views(view_line: np.ndarray, n_lines: int) -> np.ndarray:
     return out
 
 
-def arbitrate(requests: np.ndarray, lines_views: np.ndarray) -> np.ndarray:
+def arbitrate(requests: np.ndarray, views_on_line: np.ndarray) -> np.ndarray:
     """(B, L) resistor moves from per-view requests (B, V) in {-1, 0, +1}.
 
     A distributor-distributor line has two requests; the paper's table equals sign(r1 + r2).
     """
     req = np.concatenate([requests, np.zeros((requests.shape[0], 1), dtype=requests.dtype)], axis=1)
-    return np.sign(req[:, lines_views[:, 0]] + req[:, lines_views[:, 1]])
+    return np.sign(req[:, views_on_line[:, 0]] + req[:, views_on_line[:, 1]])
 
 
 def move(level: np.ndarray, change: np.ndarray, n_levels: int) -> np.ndarray:

@@ -3,176 +3,141 @@
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 
-from dvf import checkpoint, wire
-from dvf.service import Service, Stop, cpu_seconds, install_signal_handlers, run_profiled, thread_cpu_seconds
+from dvf import wire
+from dvf.config import RunConfig
+from dvf.membership import Change
+from dvf.service import HELLO_EVERY_S, Role, Service, cpu_seconds, serve, thread_cpu_seconds
+from dvf.ticks import Timeline
 from dvf.transport import TransportConfig
-from node_agent.qlearning import weighted_sum
-from orchestrator.config import RunConfig
 from plant import spaces, topology
 from plant.grid import load_grid
 from plant.sim import PlantSim
 
-HELLO_EVERY_S = 0.5
 COST_BATCH = 32  # ticks of cost per message to the orchestrator
 COST_FLUSH_S = 0.05  # s; flush a partial batch at least this often
 RESEND_BATCH = 4096  # ticks of cost per message when resending the history
 
 
-class Plant:
-    """The plant's tick loop over a Service; one run, batch of one."""
+class CostOutbox:
+    """Step costs on their way to the orchestrator: sent in batches, and the whole history again on request."""
+
+    def __init__(self, svc: Service) -> None:
+        self.svc, self.keys = svc, svc.keys
+        self.history: list[float] = []  # every tick's cost, to resend to a restarted orchestrator
+        self.pending: list[float] = []
+        self.held: dict[str, list[str]] = {}
+        self.t0 = 0  # tick of pending[0]
+        self.resend_from: int | None = None  # resend the history from this tick at the next flush
+        self.last_flush = time.monotonic()
+
+    def add(self, t: int, cost: float, held: tuple[str, ...]) -> None:
+        """Record tick t's cost and the nodes that held it."""
+        self.pending.append(cost)
+        self.history.append(cost)
+        if held:
+            self.held[str(t)] = list(held)
+
+    def due(self, waiting_for_grant: bool) -> bool:
+        """Whether to flush now: never sit on costs the orchestrator needs to grant more."""
+        return bool(self.pending or self.resend_from is not None) and (
+            waiting_for_grant or self.resend_from is not None or time.monotonic() - self.last_flush > COST_FLUSH_S)
+
+    def flush(self) -> None:
+        """Send what is pending (and a requested resend first)."""
+        if self.resend_from is not None:
+            done = self.history[: self.t0]
+            for lo in range(self.resend_from, len(done), RESEND_BATCH):
+                self.svc.put(self.keys.cost, wire.Cost(self.keys.run, lo, "plant",
+                                                       costs=tuple(done[lo : lo + RESEND_BATCH]), held={}))
+            self.resend_from = None
+        if self.pending:
+            self.svc.put(self.keys.cost, wire.Cost(self.keys.run, self.t0, "plant", costs=tuple(self.pending),
+                                                   held=self.held))
+            self.t0 += len(self.pending)
+            self.pending, self.held = [], {}
+        self.last_flush = time.monotonic()
+
+    def rewind(self, tick: int, history: list[float]) -> None:
+        """Go back to a checkpoint's tick: its history, and a resend of all of it to whoever orchestrates now."""
+        self.history, self.t0, self.resend_from = history, tick, 0
+
+
+class Plant(Role):
+    """The plant's tick loop: one run, batch of one."""
+
+    ROLE = "plant"
 
     def __init__(self, svc: Service, rc: RunConfig) -> None:
-        self.svc, self.rc = svc, rc
-        self.keys = svc.keys
-        self.grid = load_grid(rc.grid)
-        self.p = rc.experiment.protocol
-        self.sim = PlantSim(self.grid, self.p.seed, np.array([rc.trial]), rc.experiment.outages, memo_solve=True)
+        super().__init__(svc, rc, "plant", "plant")
+        self.grid = load_grid(rc.grid_file)
+        self.timeline = Timeline(rc.experiment.protocol, rc.experiment.learning)
+        self.sim = PlantSim(self.grid, rc.experiment.protocol.seed, np.array([rc.trial]), rc.experiment.outages,
+                            memo_solve=True)
         self.topology_ticks = set(topology.changes(self.sim.outages))
-        vw = self.sim.views
+        lv = self.sim.views
         self.names = self.grid.distributors
-        self.node_views = [np.flatnonzero(vw.owner == i) for i in range(self.grid.n_dist)]
-        self.node_lines = [tuple(self.grid.line_ids[li] for li in vw.line[v]) for v in self.node_views]
-        self.ones = np.ones((1, 1, self.grid.n_dist))
-        self.view_line_ids = [int(self.grid.line_ids[li]) for li in vw.line]
-        self.view_bounds = [*vw.starts.tolist(), int(vw.owner.size)]
+        self.node_views = [np.flatnonzero(lv.owner == i) for i in range(self.grid.n_dist)]
+        self.node_lines = [tuple(self.grid.line_ids[li] for li in lv.line[v]) for v in self.node_views]
+        self.view_line_ids = [int(self.grid.line_ids[li]) for li in lv.line]
+        self.view_bounds = [*lv.starts.tolist(), int(lv.owner.size)]
         self.granted = 0
         self.expected: set[str] = set(self.names)
         # Nodes this tick waits for: the expected ones alive when its observations went out (a
         # node seen later missed them, so it joins at the next tick).
         self.tick_expected: set[str] = set()
-        self.alive: dict[str, set[str]] = {}  # node -> live instances
         self.started = False
-        self.stopped = False
-        self._costs: list[float] = []
-        self._held: dict[str, list[str]] = {}
-        self._cost_t0 = 0
-        self._last_flush = time.monotonic()
-        self.ckpt = Path(rc.checkpoint_dir) / "plant.ckpt" if rc.checkpoint_dir else None
+        self.costs = CostOutbox(svc)
         self.snap: tuple | None = None
-        self.history: list[float] = []  # every tick's cost, to resend to a restarted orchestrator
-        self.orchestrators: set[str] = set()
-        self._resend = False
-        self._resend_from = 0
+        self.reqs: dict[str, wire.Request] = {}
+        self.t = -1  # the tick whose requests are being collected
+        self.t0 = 0
+        self.stamps = np.zeros(self.timeline.total + 1)
 
-    def _flush_costs(self) -> None:
-        if self._resend:
-            self._resend = False
-            done = self.history[: self._cost_t0]
-            for lo in range(self._resend_from, len(done), RESEND_BATCH):
-                self.svc.put(self.keys.cost, wire.Cost(self.keys.run, lo, "plant",
-                                                       costs=tuple(done[lo : lo + RESEND_BATCH]), held={}))
-        if self._costs:
-            self.svc.put(self.keys.cost, wire.Cost(self.keys.run, self._cost_t0, "plant",
-                                                   costs=tuple(self._costs), held=self._held))
-            self._cost_t0 += len(self._costs)
-            self._costs, self._held = [], {}
-        self._last_flush = time.monotonic()
+    # ---- inbox ---------------------------------------------------------------------------------
+    def _on_member(self, c: Change) -> None:
+        if c.role == "orchestrator" and c.new_instance and self.started:
+            self.costs.resend_from = 0  # a restarted orchestrator lost what we sent
+        if c.role == "node" and c.gone:
+            self.tick_expected.discard(c.ident)  # gone: its lines hold from now on
 
-    # ---- inbox handling ------------------------------------------------------------------------
-    def _handle(self, item, t: int, reqs: dict[str, wire.Request]) -> None:
-        if item.tag == "alive":
-            try:
-                role, ident, inst = self.keys.parse_alive(item.key)
-            except wire.WireError:
-                return
-            if role == "orchestrator" and not item.delete:
-                if self.started and inst not in self.orchestrators:
-                    self._resend, self._resend_from = True, 0  # a restarted orchestrator lost what we sent
-                self.orchestrators.add(inst)
-            if role == "node":
-                live = self.alive.setdefault(ident, set())
-                (live.discard if item.delete else live.add)(inst)
-                if not live:
-                    self.tick_expected.discard(ident)  # gone: its lines hold from now on
-            return
-        if item.tag == "ctl":
-            m = self.svc.accept(item, wire.Control, "orchestrator")
-            if m is None:
-                return
-            if m.cmd == "stop":
-                self.stopped = True
-            elif m.cmd == "resend":
-                self._resend, self._resend_from = True, max(0, m.until)
-            else:
-                self.started = True
-                self.granted = max(self.granted, m.until)
-                self.expected = {n for n in m.expected if n in self.names}
-            return
-        if item.tag == "req":
-            m = self.svc.accept(item, wire.Request, "@key")
-            if m is None:
-                return
-            if m.sender not in self.names:
-                self.svc.bad["unknown-sender"] += 1
-            elif m.tick != t:
-                self.svc.bad["stale" if m.tick < t else "future"] += 1
-            elif m.lines != self.node_lines[self.names.index(m.sender)]:
-                self.svc.bad["wrong-lines"] += 1
-            elif m.sender in reqs:
-                self.svc.bad["duplicate"] += 1
-            else:
-                reqs[m.sender] = m
+    def _on_ctl(self, m: wire.Control, key: str) -> None:
+        if m.cmd == "stop":
+            self.stopped = True
+        elif m.cmd == "resend":
+            self.costs.resend_from = max(0, m.until)
+        else:
+            self.started = True
+            self.granted = max(self.granted, m.until)
+            self.expected = {n for n in m.expected if n in self.names}
+
+    def _on_request(self, m: wire.Request, key: str) -> None:
+        bad = self.svc.bad
+        if m.sender not in self.names:
+            bad["unknown-sender"] += 1
+        elif m.tick != self.t:
+            bad["stale" if m.tick < self.t else "future"] += 1
+        elif m.lines != self.node_lines[self.names.index(m.sender)]:
+            bad["wrong-lines"] += 1
+        elif m.sender in self.reqs:
+            bad["duplicate"] += 1
+        else:
+            self.reqs[m.sender] = m
 
     # ---- publishing ----------------------------------------------------------------------------
-    # ---- checkpoints -----------------------------------------------------------------------------
-    def _ckpt_meta(self) -> dict:
-        return {"role": "plant", "id": "plant", "digest": self.rc.digest()}
-
-    def save_checkpoint(self) -> None:
-        """Write the state at the start of the last published tick (no-op without a directory)."""
-        if self.ckpt is None or self.snap is None:
-            return
-        tick, arrays, flags = self.snap
-        self.ckpt.parent.mkdir(parents=True, exist_ok=True)
-        history = np.array(self.history[:tick], dtype=np.float64)
-        checkpoint.save(self.ckpt, {**arrays, "history": history}, {**self._ckpt_meta(), "tick": tick, **flags})
-
-    def _restore(self) -> int | None:
-        """Put the simulation back at its checkpoint and republish that tick; returns the tick or None."""
-        if self.ckpt is None:
-            return None
-        got = checkpoint.guard(self.ckpt, self._ckpt_meta())
-        if got is None:
-            return None
-        a, meta = got
-        self.sim.level, self.sim.v_bus, self.sim.line_state = a["sim_level"], a["sim_v_bus"], a["sim_line_state"]
-        tick = int(meta["tick"])
-        self._cost_t0 = tick  # the orchestrator takes the replayed costs over the ones it had
-        self.history = a["history"].tolist()
-        self._resend, self._resend_from = True, 0  # whoever orchestrates now gets every cost up to here
-        self.sim.at_tick(tick)
-        self._publish_obs(tick, a["s_next"], None if meta["no_act"] else a["s_act"],
-                          None if meta["no_reward"] else a["r"], bool(meta["final"]), a["v_bus"], a["level"])
-        self.svc.log(tick, "restore", checkpoint_tick=tick)
-        return tick
-
-    def _snapshot(self, tick: int, s_next: np.ndarray, s_act: np.ndarray | None, r: np.ndarray | None,
-                  final: bool, v_bus: np.ndarray, level: np.ndarray) -> None:
-        """Keep what a restarted plant needs to publish this tick again and carry on from it."""
-        self.snap = (tick, {
-            "sim_level": self.sim.level.copy(), "sim_v_bus": self.sim.v_bus.copy(),
-            "sim_line_state": self.sim.line_state.copy(), "s_next": np.asarray(s_next).copy(),
-            "s_act": np.asarray(s_next if s_act is None else s_act).copy(),
-            "r": np.zeros((1, self.grid.n_dist)) if r is None else r.copy(),
-            "v_bus": v_bus.copy(), "level": level.copy()},
-            {"no_act": s_act is None, "no_reward": r is None, "final": bool(final)})
-
-    def _publish_obs(self, tick: int, s_next: np.ndarray, s_act: np.ndarray | None, r: np.ndarray | None,
-                     final: bool, v_bus: np.ndarray, level: np.ndarray) -> None:
-        if self.ckpt is not None:  # only a checkpointing plant needs the snapshot
-            self._snapshot(tick, s_next, s_act, r, final, v_bus, level)
-        vw = self.sim.views
-        run = self.keys.run
-        self.tick_expected = {n for n in self.expected if self.alive.get(n)}
+    def _publish(self, tick: int, s_next: np.ndarray, s_act: np.ndarray | None, r: np.ndarray | None,
+                 v_bus: np.ndarray, level: np.ndarray) -> None:
+        """Tick `tick`'s observations to every node (and the global reward to global-reward nodes)."""
+        if self.ckpt.enabled:  # only a checkpointing plant needs the snapshot
+            self._snapshot(tick, s_next, s_act, r, v_bus, level)
+        lv, run, final = self.sim.views, self.keys.run, self.timeline.is_final(tick)
+        self.tick_expected = {n for n in self.expected if self.svc.members.alive(f"node/{n}")}
         if r is not None and self.rc.algorithm == "global":
-            g = float(weighted_sum(self.ones, r)[0, 0])
+            g = float(spaces.global_reward(r)[0])
             self.svc.put(self.keys.reward, wire.GlobalReward(run, tick, "plant", reward=g))
-        other_v = v_bus[vw.other_bus].tolist()
-        lv = level[vw.line].tolist()
+        other_v, levels = v_bus[lv.other_bus].tolist(), level[lv.line].tolist()
         ids, bounds = self.view_line_ids, self.view_bounds
         states, own_v = s_next.tolist(), v_bus.tolist()
         acts = None if s_act is None else s_act.tolist()
@@ -182,104 +147,131 @@ class Plant:
             self.svc.put(self.keys.obs(name), wire.Obs(
                 run, tick, "plant", state=states[i], act_state=None if acts is None else acts[i],
                 reward=None if rs is None else rs[i], final=final, v_own_volt=own_v[i],
-                lines=tuple(zip(ids[lo:hi], other_v[lo:hi], lv[lo:hi], strict=True))))
+                lines=tuple(zip(ids[lo:hi], other_v[lo:hi], levels[lo:hi], strict=True))))
 
-    def _hello(self, tick: int, event: str) -> None:
-        self.svc.log(tick, event, digest=self.rc.digest(), instance=self.svc.instance)
+    # ---- checkpoints -----------------------------------------------------------------------------
+    def _snapshot(self, tick: int, s_next: np.ndarray, s_act: np.ndarray | None, r: np.ndarray | None,
+                  v_bus: np.ndarray, level: np.ndarray) -> None:
+        """Keep what a restarted plant needs to publish this tick again and carry on from it."""
+        self.snap = (tick, {
+            "sim_level": self.sim.level.copy(), "sim_v_bus": self.sim.v_bus.copy(),
+            "sim_line_state": self.sim.line_state.copy(), "s_next": np.asarray(s_next).copy(),
+            "s_act": np.asarray(s_next if s_act is None else s_act).copy(),
+            "r": np.zeros((1, self.grid.n_dist)) if r is None else r.copy(),
+            "v_bus": v_bus.copy(), "level": level.copy()},
+            {"no_act": s_act is None, "no_reward": r is None})
+
+    def save_checkpoint(self) -> None:
+        """Write the state at the start of the last published tick."""
+        if self.snap is not None:
+            tick, arrays, flags = self.snap
+            history = np.array(self.costs.history[:tick], dtype=np.float64)
+            self.ckpt.save({**arrays, "history": history}, tick=tick, **flags)
+
+    def _restore(self) -> int | None:
+        """Put the simulation back at its checkpoint and republish that tick; returns the tick or None."""
+        got = self.ckpt.load()
+        if got is None:
+            return None
+        a, meta = got
+        self.sim.level, self.sim.v_bus, self.sim.line_state = a["sim_level"], a["sim_v_bus"], a["sim_line_state"]
+        tick = int(meta["tick"])
+        self.costs.rewind(tick, a["history"].tolist())  # the orchestrator takes the replayed costs
+        self.sim.at_tick(tick)
+        self._publish(tick, a["s_next"], None if meta["no_act"] else a["s_act"],
+                      None if meta["no_reward"] else a["r"], a["v_bus"], a["level"])
+        self.svc.log(tick, "restore", checkpoint_tick=tick)
+        return tick
 
     # ---- the run -------------------------------------------------------------------------------
-    def run(self) -> int:
-        """Wait for start, then tick until the end; returns an exit code."""
-        try:
-            return self._run()
-        finally:
-            self.save_checkpoint()  # also on SIGTERM/SIGINT
+    def start(self) -> bool:
+        """Start when the orchestrator says so and every expected node's token is seen here.
 
-    def _run(self) -> int:
-        svc, keys, total = self.svc, self.keys, self.p.total_steps
-        svc.subscribe(keys.req("*"), "req")
-        svc.subscribe(keys.ctl, "ctl")
-        svc.watch_liveliness(keys.alive_all)
+        A node's subscriptions, declared before its token, are then known to this session too.
+        """
+        svc, keys = self.svc, self.keys
+        svc.route(keys.req("*"), wire.Request, "@key", self._on_request)
+        svc.route(keys.ctl, wire.Control, "orchestrator", self._on_ctl)
+        svc.watch_members(self._on_member)
         for name in self.names:
             svc.publisher(keys.obs(name))
         svc.announce()
-        last_hello = 0.0
-        dummy: dict = {}
-        # Start when the orchestrator says so and every expected node's token is seen here (its
-        # subscriptions, declared before its token, are then known to this session too).
-        while not (self.started and all(self.alive.get(n) for n in self.expected)):
-            if self.stopped:
-                return 0
+        deadline, last_hello = time.monotonic() + self.rc.give_up_s, 0.0
+        while not (self.started and svc.members.all_alive(f"node/{n}" for n in self.expected)):
+            if self.stopped or time.monotonic() > deadline:
+                return False
             if time.monotonic() - last_hello > HELLO_EVERY_S:
-                self._hello(0, "ready")
+                self.hello(0, "ready")
                 last_hello = time.monotonic()
-            item = svc.get(0.05)
-            if item is not None:
-                self._handle(item, -1, dummy)
+            svc.pump(0.05)
         t0 = self._restore()
         if t0 is None:
             t0 = 0
             self.sim.reset(0)
-            self._publish_obs(0, self.sim.node_states[0], None, None, total == 0, self.sim.v_bus[0],
-                              self.sim.level[0])
+            self._publish(0, self.sim.node_states[0], None, None, self.sim.v_bus[0], self.sim.level[0])
+        self.t0 = t0
+        self.stamps[t0] = time.perf_counter()
+        return True
+
+    def _collect(self, t: int) -> bool:
+        """Gather tick t's requests until all expected are in (or the tick timeout passes) and it is granted."""
+        self.t, self.reqs = t, {}
+        deadline = time.monotonic() + self.rc.tick_timeout_s
+        while not self.stopped:
+            granted = self.granted > t
+            if granted and all(n in self.reqs for n in self.tick_expected):
+                return True
+            if self.costs.due(not granted):
+                self.costs.flush()
+            wait = deadline - time.monotonic()
+            if wait <= 0 and granted:
+                return True  # missing requesters hold this tick
+            self.svc.pump(wait if granted else 0.5)
+        return False
+
+    def _step(self, t: int) -> None:
+        """Apply tick t's requests, solve, log its cost, reset the episode if it ends, publish tick t + 1."""
+        req = np.zeros((1, self.sim.views.owner.size), dtype=np.int64)
+        for name, m in self.reqs.items():
+            req[0, self.node_views[self.names.index(name)]] = m.requests
+        if t in self.topology_ticks:
+            mask = topology.in_service(self.grid, self.sim.outages, t)
+            self.svc.log(t, "topology", open_lines=[self.grid.line_ids[k] for k in np.flatnonzero(mask == 0)])
+        self.sim.apply(req, t)
+        r = self.sim.rewards
+        self.costs.add(t, float(spaces.step_cost(r)[0]), tuple(sorted(set(self.names) - set(self.reqs))))
+        if len(self.costs.pending) >= COST_BATCH or self.timeline.is_final(t + 1):
+            self.costs.flush()
+        s_next, v_bus, level = self.sim.node_states[0], self.sim.v_bus[0], self.sim.level[0]
+        s_act = None
+        if self.timeline.resets_after(t):
+            self.sim.reset(t + 1)
+            s_act = self.sim.node_states[0]
+        self._publish(t + 1, s_next, s_act, r, v_bus, level)
+        self.stamps[t + 1] = time.perf_counter()
+
+    def ticks(self) -> None:
+        """Every tick from the start (or the checkpoint) to the end of the run."""
         every = self.rc.checkpoint_every
-        stamps = np.zeros(total + 1)
-        stamps[t0] = time.perf_counter()
-        t = t0
-        for t in range(t0, total):
-            reqs: dict[str, wire.Request] = {}
-            deadline = time.monotonic() + self.rc.tick_timeout_s
-            while not self.stopped:
-                if self.granted > t and all(n in reqs for n in self.tick_expected):
-                    break
-                if (self._costs or self._resend) and (self.granted <= t or self._resend
-                                                      or time.monotonic() - self._last_flush > COST_FLUSH_S):
-                    self._flush_costs()  # never sit on costs the orchestrator needs to grant more
-                wait = deadline - time.monotonic()
-                if wait <= 0 and self.granted > t:
-                    break  # missing requesters hold this tick
-                item = svc.get(wait if self.granted > t else 0.5)
-                if item is not None:
-                    self._handle(item, t, reqs)
-            if self.stopped:
-                break
-            req = np.zeros((1, self.sim.views.owner.size), dtype=np.int64)
-            for name, m in reqs.items():
-                req[0, self.node_views[self.names.index(name)]] = m.requests
-            held = tuple(sorted(set(self.names) - set(reqs)))
-            if t in self.topology_ticks:
-                mask = topology.in_service(self.grid, self.sim.outages, t)
-                svc.log(t, "topology", open_lines=[self.grid.line_ids[k] for k in np.flatnonzero(mask == 0)])
-            self.sim.apply(req, t)
-            r = self.sim.rewards
-            self._costs.append(float(spaces.step_cost(r)[0]))
-            self.history.append(self._costs[-1])
-            if held:
-                self._held[str(t)] = list(held)
-            if len(self._costs) >= COST_BATCH or t + 1 == total:
-                self._flush_costs()
-            s_next, v_bus, level = self.sim.node_states[0], self.sim.v_bus[0], self.sim.level[0]
-            s_act = None
-            if (t + 1) % self.p.episode_steps == 0 and t + 1 < total:
-                self.sim.reset(t + 1)
-                s_act = self.sim.node_states[0]
-            self._publish_obs(t + 1, s_next, s_act, r, t + 1 == total, v_bus, level)
-            stamps[t + 1] = time.perf_counter()
+        for t in range(self.t0, self.timeline.total):
+            if not self._collect(t):
+                return
+            self._step(t)
+            self.t = t + 1
             if every and (t + 1) % every == 0:
                 self.save_checkpoint()
-        dt_us = np.diff(stamps[t0 : t + 2]) * 1e6 if total > t0 else np.zeros(1)
+
+    def stop(self) -> int:
+        """Bye, with the tick-time percentiles, the bad messages and the CPU used."""
+        dt_us = np.diff(self.stamps[self.t0 : max(self.t, self.t0) + 1]) * 1e6
+        dt_us = dt_us if dt_us.size else np.zeros(1)
         tick_us = {"p50": round(float(np.median(dt_us)), 1), "p99": round(float(np.percentile(dt_us, 99)), 1),
                    "mean": round(float(dt_us.mean()), 1)}
-        svc.log(total, "bye", bad=dict(svc.bad), cpu_s=cpu_seconds(), main_thread_cpu_s=thread_cpu_seconds(),
-                tick_us=tick_us)
+        self.svc.log(self.timeline.total, "bye", bad=dict(self.svc.bad), cpu_s=cpu_seconds(),
+                     main_thread_cpu_s=thread_cpu_seconds(), tick_us=tick_us)
         return 0
 
 
 def main(tc: TransportConfig, rc: RunConfig) -> int:
     """Run the plant of one distributed run (`dvf plant`)."""
-    install_signal_handlers()
-    try:
-        with Service(tc, rc.run_id, "plant", "plant") as svc:
-            return run_profiled(Plant(svc, rc).run, "plant")
-    except Stop:
-        return 0
+    return serve(lambda svc: Plant(svc, rc), tc, rc, "plant", "plant", "plant")

@@ -24,8 +24,8 @@ class PlantSim:
         self.outages = topology.for_grid(grid, outages)
         self.in_service: np.ndarray | None = None  # None: every line in service
         self.circuit = physics.circuit(grid)
-        self.views = spaces.views(grid)
-        self.lines_views = physics.line_views(self.views.line, grid.n_lines)
+        self.views = spaces.view_index(grid)
+        self.views_on_line = physics.views_on_line(self.views.line, grid.n_lines)
         self.trials = np.asarray(trials, dtype=np.int64)
         self._reset_key = rng.key(seed, self.trials[:, None], rng.Stream.RESET, 0)  # (B, 1)
         self.level = np.zeros((self.trials.size, grid.n_lines), dtype=np.int64)
@@ -58,7 +58,7 @@ class PlantSim:
         """Arbitrate per-view requests (B, V), move the resistors, solve (with the outages of `tick`)."""
         if tick is not None:
             self.at_tick(tick)
-        change = physics.arbitrate(req, self.lines_views)
+        change = physics.arbitrate(req, self.views_on_line)
         self.level = physics.move(self.level, change, self.circuit.n_levels)
         v_new = self._solve()
         self.line_state = spaces.line_states(self.views, v_new, self.v_bus, self.level)

@@ -1,6 +1,6 @@
 """Pure kernels of a distributor's local spaces: observation items, state index, actions, reward.
 
-Conventions (SPEC sections 2-4), all mixed-radix with the first line (lowest line id) most
+Conventions (docs/model.md sections 2-4), all mixed-radix with the first line (lowest line id) most
 significant, like ``np.ravel_multi_index``:
 
 * line state = ``item1 * (n2 * 3) + item2 * 3 + item3`` with
@@ -25,7 +25,7 @@ AT_MIN, AT_MAX, BETWEEN = 0, 1, 2
 
 
 @dataclass(frozen=True, eq=False)
-class Views:
+class ViewIndex:
     """Per-view index arrays (a view is one line seen by one distributor), built once per grid."""
 
     n_nodes: int
@@ -44,12 +44,12 @@ class Views:
     is_dd: np.ndarray  # (V,) 1 on distributor-distributor views
     is_city: np.ndarray  # (V,) 1 on distributor-city views
 
-    def select(self, nodes: np.ndarray) -> Views:
+    def select(self, nodes: np.ndarray) -> ViewIndex:
         """The views of some distributors only (ascending), owners renumbered 0..len(nodes)-1."""
         nodes = np.asarray(nodes)
         keep = np.isin(self.owner, nodes)
         owner = np.searchsorted(nodes, self.owner[keep])
-        return Views(
+        return ViewIndex(
             n_nodes=len(nodes),
             owner=owner,
             **{f: getattr(self, f)[keep] for f in ("line", "kind", "own_bus", "other_bus", "n_item2",
@@ -61,9 +61,9 @@ class Views:
         )
 
 
-def views(grid: Grid) -> Views:
+def view_index(grid: Grid) -> ViewIndex:
     """Per-view index arrays of a grid."""
-    vt = grid.views
+    vt = grid.view_table
     owner, line, kind, other = (vt[:, k].copy() for k in range(4))
     n_item2 = np.where(kind == LineKind.DISTRIBUTOR, 3, np.where(kind == LineKind.CITY, 2, 1))
     v_des = np.zeros(len(vt))
@@ -78,7 +78,7 @@ def views(grid: Grid) -> Views:
             state_mult[v], action_mult[v] = sm, am
             sm *= int(kind[v])
             am *= 3
-    return Views(
+    return ViewIndex(
         n_nodes=grid.n_dist, owner=owner, line=line, kind=kind, own_bus=owner.copy(), other_bus=other,
         n_item2=n_item2, city_v_des_volt=v_des, state_mult=state_mult, action_mult=action_mult,
         n_levels=grid.physics.n_levels, same_tol_volt=grid.physics.same_tol_volt,
@@ -91,7 +91,7 @@ def _starts(owner: np.ndarray, n_nodes: int) -> np.ndarray:
     return np.searchsorted(owner, np.arange(n_nodes))
 
 
-def line_states(vw: Views, v_bus: np.ndarray, v_bus_prev: np.ndarray | None, level: np.ndarray) -> np.ndarray:
+def line_states(vw: ViewIndex, v_bus: np.ndarray, v_bus_prev: np.ndarray | None, level: np.ndarray) -> np.ndarray:
     """(B, V) local state of every view from voltages (B, n_bus), previous voltages, levels (B, L).
 
     ``v_bus_prev=None`` marks the first tick of an episode, where item 2 of a distributor line is "same".
@@ -112,27 +112,27 @@ def line_states(vw: Views, v_bus: np.ndarray, v_bus_prev: np.ndarray | None, lev
     return item1 * (vw.n_item2 * 3) + item2 * 3 + item3
 
 
-def node_states(vw: Views, line_state: np.ndarray) -> np.ndarray:
+def node_states(vw: ViewIndex, line_state: np.ndarray) -> np.ndarray:
     """(B, N) state index of every distributor from view states (B, V)."""
     return np.add.reduceat(line_state * vw.state_mult, vw.starts, axis=1)
 
 
-def decode_states(vw: Views, s: np.ndarray) -> np.ndarray:
+def decode_states(vw: ViewIndex, s: np.ndarray) -> np.ndarray:
     """(B, V) view states from node states (B, N): the inverse of ``node_states``."""
     return (s[:, vw.owner] // vw.state_mult) % vw.kind
 
 
-def split_line_state(vw: Views, line_state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def split_line_state(vw: ViewIndex, line_state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Items 1, 2 and 3 of view states (B, V)."""
     return line_state // (vw.n_item2 * 3), (line_state // 3) % vw.n_item2, line_state % 3
 
 
-def requests(vw: Views, a: np.ndarray) -> np.ndarray:
+def requests(vw: ViewIndex, a: np.ndarray) -> np.ndarray:
     """(B, V) per-line requests in {-1, 0, +1} from joint actions (B, N)."""
     return (a[:, vw.owner] // vw.action_mult) % 3 - 1
 
 
-def joint_action(vw: Views, req: np.ndarray) -> np.ndarray:
+def joint_action(vw: ViewIndex, req: np.ndarray) -> np.ndarray:
     """(B, N) joint actions from per-view requests (B, V): the inverse of ``requests``."""
     return np.add.reduceat((req + 1) * vw.action_mult, vw.starts, axis=1)
 
@@ -144,7 +144,7 @@ def shortfall_volt(grid: Grid, v_bus: np.ndarray) -> np.ndarray:
 
 
 def local_rewards(grid: Grid, v_bus: np.ndarray) -> np.ndarray:
-    """(B, N) reward R_i = -sum of the shortfalls of the cities on distributor i (SPEC section 4)."""
+    """(B, N) reward R_i = -sum of the shortfalls of the cities on distributor i (docs/model.md section 4)."""
     short = shortfall_volt(grid, v_bus)
     out = np.zeros((v_bus.shape[0], grid.n_dist))
     owner = grid.city_owner
@@ -160,3 +160,11 @@ def step_cost(r: np.ndarray) -> np.ndarray:
     for i in range(r.shape[1]):
         cost -= r[:, i]
     return cost
+
+
+def global_reward(r: np.ndarray) -> np.ndarray:
+    """(B,) R = sum_i R_i in ascending node order, bit for bit what a row of all-ones weights sums to.
+
+    Negation is exact, so this is -step_cost; adding 0.0 turns the -0.0 of a cost of 0 into 0.0.
+    """
+    return -step_cost(r) + 0.0

@@ -2,21 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from plant.grid import Grid, GridError
-
-
-@dataclass(frozen=True)
-class LineOutage:
-    """Line `line` (its id in the grid file) of grid `grid` is open for ticks start_tick <= t < end_tick."""
-
-    grid: str  # grid name the outage belongs to (line ids are per grid)
-    line: int  # line id
-    start_tick: int  # first tick without the line
-    end_tick: int  # first tick with the line restored
+from dvf.config import LineOutage
+from plant.grid import Grid, GridError, components
 
 
 def for_grid(grid: Grid, outages) -> tuple[LineOutage, ...]:
@@ -58,18 +47,11 @@ def adjacency(grid: Grid, mask: np.ndarray) -> np.ndarray:
 
 
 def _check_fed(grid: Grid, mask: np.ndarray, tick: int) -> None:
-    parent = list(range(grid.n_unknown + grid.n_prov))
-
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for li in np.flatnonzero(mask > 0):
-        parent[find(int(grid.line_a[li]))] = find(int(grid.line_b[li]))
-    fed = {find(grid.n_unknown + p) for p in range(grid.n_prov)}
-    cut = [d for i, d in enumerate(grid.distributors) if find(i) not in fed]
+    n_bus = grid.n_unknown + grid.n_prov
+    live = np.flatnonzero(mask > 0)
+    comp = components(n_bus, zip(grid.line_a[live], grid.line_b[live], strict=True))
+    fed = {comp[grid.n_unknown + p] for p in range(grid.n_prov)}
+    cut = [d for i, d in enumerate(grid.distributors) if comp[i] not in fed]
     if cut:
         raise GridError(f"outages on grid {grid.name} at tick {tick} leave {', '.join(cut)} without a provider; "
                         f"choose lines whose loss keeps every distributor fed")

@@ -10,14 +10,14 @@ import sys
 
 import pytest
 
-from dvf.cli import build_parser
+from apps.cli import build_parser
+from apps.compose import HEALTH_FILE, OVERRIDE_FILE, compose_yaml, router_override_yaml, service_commands
+from dvf.config import ExperimentConfig, ProtocolConfig
+from dvf.results import cost_sha256
 from dvf.transport import free_tcp_endpoint
-from orchestrator.compose import HEALTH_FILE, OVERRIDE_FILE, compose_yaml, router_override_yaml, service_commands
-from orchestrator.config import ExperimentConfig, ProtocolConfig
-from orchestrator.experiment import cost_sha256
 from tests.test_distributed import ROOT, engine_run
 
-DVF = [sys.executable, "-m", "dvf.cli"]
+DVF = [sys.executable, "-m", "apps.cli"]
 
 
 def stop_all(procs: list[subprocess.Popen]) -> None:
@@ -38,7 +38,7 @@ def test_dvf_compose_reproduces_the_checked_in_files():
 
 
 def test_every_service_command_is_accepted_by_the_cli():
-    from dvf import cli
+    from apps import flags
 
     cmds = service_commands((ROOT / "docker-compose.yml").read_text())
     assert {"router", "orchestrator", "plant", "node-d0", "node-d3"} <= set(cmds)
@@ -49,7 +49,7 @@ def test_every_service_command_is_accepted_by_the_cli():
         assert argv[0] == "dvf", name
         args = build_parser().parse_args(argv[1:])
         if args.command in ("orchestrator", "plant", "node"):
-            cli._run_config(args)  # validates grid, algorithm, steps, run id
+            flags.run_config(args)  # validates grid, algorithm, steps, run id
         assert args.health_file == HEALTH_FILE, name  # what the health check probes
 
 

@@ -13,18 +13,18 @@ from pathlib import Path
 
 import pytest
 
+from dvf.config import ExperimentConfig, ProtocolConfig, RunConfig
+from dvf.results import cost_sha256
 from dvf.service import Service
 from dvf.transport import TransportConfig, free_tcp_endpoint
+from engine.local import LocalEngine, RunSpec
 from node_agent.service import Node
-from orchestrator.config import ExperimentConfig, ProtocolConfig, RunConfig
-from orchestrator.engine import LocalEngine, RunSpec
-from orchestrator.experiment import cost_sha256
 from orchestrator.service import Orchestrator
 from plant.grid import load_grid
 from plant.service import Plant
 
 ROOT = Path(__file__).resolve().parents[1]
-DVF = [sys.executable, "-m", "dvf.cli"]
+DVF = [sys.executable, "-m", "apps.cli"]
 
 
 def engine_run(grid: str, algorithm: str, cfg: ExperimentConfig, trial: int = 0):
@@ -43,7 +43,7 @@ def node_table_sha(engine: LocalEngine, i: int) -> str:
 def run_in_process(tmp_path: Path, grid: str, algorithm: str, cfg: ExperimentConfig) -> dict:
     """Every role in its own thread with its own zenoh session, meshed on loopback."""
     ep = free_tcp_endpoint()
-    rc = RunConfig(grid, algorithm, 0, cfg, f"t-{algorithm}", tick_timeout_s=20.0, start_timeout_s=30.0)
+    rc = RunConfig.of(load_grid(grid), algorithm, 0, cfg, f"t-{algorithm}", tick_timeout_s=20.0, start_timeout_s=30.0)
     listen = TransportConfig(listen=(ep,))
     peer = TransportConfig(listen=("tcp/127.0.0.1:0",), connect=(ep,))
     errors: list[BaseException] = []

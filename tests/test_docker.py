@@ -17,9 +17,9 @@ from pathlib import Path
 
 import pytest
 
-from orchestrator.compose import ROUTER_PORT, compose_yaml
-from orchestrator.config import ExperimentConfig, ProtocolConfig
-from orchestrator.experiment import cost_sha256
+from apps.compose import ROUTER_PORT, compose_yaml
+from dvf.config import ExperimentConfig, ProtocolConfig
+from dvf.results import cost_sha256
 from tests.test_distributed import ROOT, engine_run
 
 pytestmark = pytest.mark.slow

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from dvf import rng
+from dvf.config import ExperimentConfig, LearningConfig, ProtocolConfig, load_experiment
+from dvf.ticks import Timeline
+from engine.local import LocalEngine, RunSpec
 from node_agent import qlearning as ql
-from node_agent.config import LearningConfig
-from orchestrator.config import ExperimentConfig, ProtocolConfig, load_experiment
-from orchestrator.engine import LocalEngine, RunSpec
 from plant.grid import load_grid
 
 SHORT = ExperimentConfig(protocol=ProtocolConfig(learn_steps=900, eval_steps=300, episode_steps=300))
@@ -45,14 +45,17 @@ def test_trials_share_resets_across_algorithms():
     assert not np.array_equal(lv[0], lv[2])
 
 
-def test_schedules_follow_spec_section_6():
-    lc = LearningConfig()
-    assert lc.epsilon(0, 60000) == 1.0 and lc.epsilon(29999, 60000) == 1.0
-    assert lc.epsilon(45000, 60000) == pytest.approx(0.05**0.5)
-    assert lc.epsilon(59999, 60000) == pytest.approx(0.05, rel=1e-3)
-    assert lc.epsilon(60000, 60000) == 0.05
-    assert lc.alpha(0, 60000) == 0.1
-    assert lc.alpha(30000, 60000) == pytest.approx(0.1 * 0.1**0.5)
+def test_schedules_follow_the_model_section_7():
+    tl = Timeline(ProtocolConfig(), LearningConfig())
+    assert tl.epsilon(0) == 1.0 and tl.epsilon(29999) == 1.0
+    assert tl.epsilon(45000) == pytest.approx(0.05**0.5)
+    assert tl.epsilon(59999) == pytest.approx(0.05, rel=1e-3)
+    assert tl.epsilon(60000) == 0.05
+    assert tl.alpha(0) == 0.1
+    assert tl.alpha(30000) == pytest.approx(0.1 * 0.1**0.5)
+    assert tl.learns(59999) and not tl.learns(60000) and tl.phase(60000) == "eval"
+    assert tl.resets_after(299) and not tl.resets_after(300) and not tl.resets_after(119999)
+    assert tl.is_final(120000) and not tl.is_final(119999)
     cfg = load_experiment()
     assert cfg.protocol.learn_steps == 60000 and cfg.protocol.eval_steps == 60000 and cfg.learning.gamma == 0.95
 

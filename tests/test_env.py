@@ -9,11 +9,12 @@ pytest.importorskip("pettingzoo")
 
 from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test  # noqa: E402
 
+from dvf.config import ExperimentConfig, ProtocolConfig  # noqa: E402
+from dvf.ticks import Timeline, act_and_value  # noqa: E402
+from engine.local import LocalEngine, RunSpec  # noqa: E402
 from node_agent import qlearning as ql  # noqa: E402
 from node_agent.agent import TabularAgents  # noqa: E402
 from node_agent.weights import weight_matrices  # noqa: E402
-from orchestrator.config import ExperimentConfig, ProtocolConfig  # noqa: E402
-from orchestrator.engine import LocalEngine, RunSpec  # noqa: E402
 from plant import env as penv  # noqa: E402
 from plant import spaces  # noqa: E402
 from plant.grid import available_grids, load_grid  # noqa: E402
@@ -86,12 +87,12 @@ def test_fixed_levels_option() -> None:
 
 
 def _run_through_env(grid, cfg: ExperimentConfig, algorithm: str, trial: int) -> np.ndarray:
-    """One run of our Q-learning driven through the env, in the engine's act-then-learn order."""
+    """One run of our Q-learning driven through the env, in the tick protocol's act-then-learn order."""
     p = cfg.protocol
+    tl = Timeline(p, cfg.learning)
     e = penv.parallel_env(grid, episode_steps=p.episode_steps)
     ids = e.possible_agents
-    agents = TabularAgents(grid.n_states, grid.n_actions, np.arange(grid.n_dist), p.seed, [trial],
-                           cfg.learning, p.learn_steps)
+    agents = TabularAgents(grid.n_states, grid.n_actions, np.arange(grid.n_dist), [trial], tl)
     wr, wv = (w[None] for w in weight_matrices(algorithm, grid.adjacency))
 
     def vec(d) -> np.ndarray:
@@ -105,21 +106,17 @@ def _run_through_env(grid, cfg: ExperimentConfig, algorithm: str, trial: int) ->
         obs, rew, _, trunc, info = e.step({ag: a[0, i] for i, ag in enumerate(ids)})
         s_tp1, r_t = vec(obs), vec(rew)
         cost[t] = info[ids[0]]["step_cost"]
-        if t + 1 < p.total_steps:
-            if trunc[ids[0]]:
-                # The last transition bootstraps from x'; the next action comes from the reset state.
-                v_tp1 = agents.values(s_tp1)
-                obs, _ = e.reset()
-                assert e.tick == t + 1
-                s_act = vec(obs)
-                a_tp1, _ = agents.act(t + 1, s_act)
-            else:
-                s_act = s_tp1
-                a_tp1, v_tp1 = agents.act(t + 1, s_act)
-        else:
-            v_tp1, s_act, a_tp1 = agents.values(s_tp1), s_tp1, a
-        agents.learn(t, s, a, ql.weighted_sum(wr, r_t), ql.weighted_sum(wv, v_tp1))
-        s, a = s_act, a_tp1
+        s_reset = None
+        if tl.resets_after(t):
+            assert trunc[ids[0]]  # the env's episodes end where the protocol's do
+            obs, _ = e.reset()
+            assert e.tick == t + 1
+            s_reset = vec(obs)
+        a_tp1, v_tp1 = act_and_value(agents, t + 1, s_tp1, s_reset, tl.is_final(t + 1))
+        if tl.learns(t):
+            agents.learn(t, s, a, ql.weighted_sum(wr, r_t), ql.weighted_sum(wv, v_tp1))
+        if a_tp1 is not None:
+            s, a = (s_tp1 if s_reset is None else s_reset), a_tp1
     return cost
 
 

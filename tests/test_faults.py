@@ -16,13 +16,13 @@ import msgpack
 import pytest
 
 from dvf import checkpoint, wire
+from dvf.config import ExperimentConfig, ProtocolConfig
+from dvf.results import cost_sha256
 from dvf.service import Service, wait_until
 from dvf.transport import TransportConfig
-from orchestrator.config import ExperimentConfig, ProtocolConfig
-from orchestrator.experiment import cost_sha256
 from tests.test_distributed import ROOT, _alive, engine_run
 
-DVF = [sys.executable, "-m", "dvf.cli"]
+DVF = [sys.executable, "-m", "apps.cli"]
 
 
 def events(out: Path) -> list[dict]:

@@ -1,33 +1,97 @@
-"""Who may import what: zenoh only at the edge, kernels on numpy and the standard library."""
+"""Who may import what: one direction of imports, zenoh only at the edge, kernels on numpy and the standard library.
+
+The layers, lowest first (README "Layout" draws them):
+base (dvf/) -> domain (plant/, node_agent/) -> runners (engine/ and the three role processes)
+-> apps (apps/) -> the CLI (apps/cli.py and the packages' __main__.py). A module may import its
+own layer and those below it, never one above.
+"""
 
 import ast
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("dvf", "plant", "node_agent", "orchestrator")
-ZENOH_ALLOWED = {"dvf/transport.py", "dvf/service.py", "dvf/router.py", "plant/service.py", "node_agent/service.py",
+PACKAGES = ("dvf", "plant", "node_agent", "orchestrator", "engine", "apps")
+LAYERS = ("base", "domain", "runners", "apps", "cli")
+RUNNERS = {"plant/service.py", "node_agent/service.py", "orchestrator/service.py", "orchestrator/__init__.py"}
+ZENOH_ALLOWED = {"dvf/transport.py", "dvf/service.py", "apps/router.py", "plant/service.py", "node_agent/service.py",
                  "orchestrator/service.py"}
 KERNELS = {"dvf/rng.py": set(), "plant/physics.py": {"plant.grid"}, "plant/spaces.py": {"plant.grid"},
            "node_agent/qlearning.py": set(), "node_agent/weights.py": set()}
 
 
+def layer(rel: str) -> str:
+    """The layer of a module of the project, by its path."""
+    pkg = rel.split("/")[0]
+    if rel.endswith("/__main__.py") or rel == "apps/cli.py":
+        return "cli"
+    if rel in RUNNERS or pkg == "engine":
+        return "runners"
+    return {"dvf": "base", "plant": "domain", "node_agent": "domain", "apps": "apps"}[pkg]
+
+
 def imports(path: Path) -> set[str]:
+    """Every module a file imports (for `from a import b`, both a and a.b: b may be a module)."""
     out = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module:
             out.add(node.module)
+            out |= {f"{node.module}.{a.name}" for a in node.names}
     return out
 
 
-def test_only_service_modules_import_zenoh():
+def module_file(name: str) -> str | None:
+    """The project file of a module name, or None for a module from elsewhere (or a name that is no module)."""
+    parts = name.split(".")
+    if parts[0] not in PACKAGES:
+        return None
+    for rel in ("/".join(parts) + ".py", "/".join(parts) + "/__init__.py"):
+        if (ROOT / rel).is_file():
+            return rel
+    return None
+
+
+def project_files():
     for pkg in PACKAGES:
-        for f in (ROOT / pkg).rglob("*.py"):
-            rel = f.relative_to(ROOT).as_posix()
-            if any(m.split(".")[0] == "zenoh" for m in imports(f)):
-                assert rel in ZENOH_ALLOWED, f"{rel} imports zenoh"
+        for f in sorted((ROOT / pkg).rglob("*.py")):
+            yield f, f.relative_to(ROOT).as_posix()
+
+
+def upward_imports(rel: str, names: set[str]) -> list[str]:
+    """The imports of module `rel` that reach a higher layer, or cross between the two domain packages."""
+    bad = []
+    for name in sorted(names):
+        target = module_file(name)
+        if target is None or target == rel:
+            continue
+        if LAYERS.index(layer(target)) > LAYERS.index(layer(rel)):
+            bad.append(f"{rel} ({layer(rel)}) imports {name} ({layer(target)})")
+        elif layer(rel) == layer(target) == "domain" and rel.split("/")[0] != target.split("/")[0]:
+            bad.append(f"{rel} imports {name}: the plant and the learner know nothing of each other")
+    return bad
+
+
+def test_no_module_imports_from_a_layer_above_its_own():
+    bad = [b for f, rel in project_files() for b in upward_imports(rel, imports(f))]
+    assert not bad, "upward imports:\n" + "\n".join(bad)
+
+
+def test_the_checker_sees_an_upward_import():
+    # The rule above must be able to fail: a kernel importing the engine, or the plant the learner.
+    assert upward_imports("plant/physics.py", {"engine.local"})
+    assert upward_imports("dvf/wire.py", {"plant.grid"})
+    assert upward_imports("plant/sim.py", {"node_agent.qlearning"})
+    assert upward_imports("apps/demo.py", {"apps.cli"})
+    assert not upward_imports("apps/cli.py", {"apps.demo", "engine.local", "dvf.wire"})
+    assert not upward_imports("plant/service.py", {"node_agent.qlearning", "dvf.service"})
+
+
+def test_only_service_modules_import_zenoh():
+    for f, rel in project_files():
+        if any(m.split(".")[0] == "zenoh" for m in imports(f)):
+            assert rel in ZENOH_ALLOWED, f"{rel} imports zenoh"
 
 
 def test_kernels_import_numpy_and_the_standard_library_only():
@@ -35,10 +99,22 @@ def test_kernels_import_numpy_and_the_standard_library_only():
     for rel, allowed in KERNELS.items():
         for m in imports(ROOT / rel):
             top = m.split(".")[0]
-            assert top in stdlib or top in ("numpy", "scipy", "__future__") or m in allowed, f"{rel} imports {m}"
+            if top in stdlib or top in ("numpy", "scipy", "__future__") or m in allowed:
+                continue
+            # `from plant.grid import Grid` also yields "plant.grid.Grid", which is no module.
+            assert module_file(m) is None and m.rsplit(".", 1)[0] in allowed, f"{rel} imports {m}"
 
 
 def test_every_module_has_a_docstring():
-    for pkg in PACKAGES:
-        for f in (ROOT / pkg).rglob("*.py"):
-            assert ast.get_docstring(ast.parse(f.read_text())), f"{f} has no module docstring"
+    for f, _ in project_files():
+        assert ast.get_docstring(ast.parse(f.read_text())), f"{f} has no module docstring"
+
+
+def test_functions_are_short():
+    # About 60 lines at most: a longer function is several steps that want names of their own.
+    long = []
+    for f, rel in project_files():
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) and node.end_lineno - node.lineno + 1 > 62:
+                long.append(f"{rel}:{node.lineno} {node.name} ({node.end_lineno - node.lineno + 1} lines)")
+    assert not long, "long functions:\n" + "\n".join(long)

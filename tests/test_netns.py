@@ -82,7 +82,7 @@ class Lab:
         """Run `python -m dvf.cli argv` in host's namespace, output to <tmp>/proc-<tag>.log."""
         f = (self.tmp / f"proc-{tag}.log").open("w")
         self.files.append(f)
-        p = subprocess.Popen([IP, "netns", "exec", self.ns(host), sys.executable, "-m", "dvf.cli", *argv],
+        p = subprocess.Popen([IP, "netns", "exec", self.ns(host), sys.executable, "-m", "apps.cli", *argv],
                              cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
                              env=dict(os.environ, PYTHONUNBUFFERED="1"))
         self.procs.append(p)

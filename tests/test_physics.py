@@ -102,13 +102,13 @@ CODE = {"halve": -1, "same": 0, "double": 1}
 @pytest.mark.parametrize("cell", list(ARBITRATION))
 def test_arbitration_table_cell_by_cell(cell, grid_file):
     g = load_grid(grid_file(CHAIN3))
-    vw = spaces.views(g)
-    lv = physics.line_views(vw.line, g.n_lines)
+    vw = spaces.view_index(g)
+    on_line = physics.views_on_line(vw.line, g.n_lines)
     req = np.zeros((1, vw.owner.size), dtype=np.int64)
     dd = np.flatnonzero(vw.line == g.line_ids.index(1))
     assert dd.size == 2  # the distributor-distributor line has two requesters
     req[0, dd[0]], req[0, dd[1]] = CODE[cell[0]], CODE[cell[1]]
-    change = physics.arbitrate(req, lv)
+    change = physics.arbitrate(req, on_line)
     assert change[0, 1] == CODE[ARBITRATION[cell]]
 
 

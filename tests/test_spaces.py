@@ -24,7 +24,7 @@ def test_line_state_counts_and_the_papers_1296():
 
 def test_every_line_state_is_reachable_and_in_range():
     g = load_grid("B")
-    vw = spaces.views(g)
+    vw = spaces.view_index(g)
     c = physics.circuit(g)
     rng = np.random.default_rng(0)
     lv = rng.integers(0, 6, size=(4000, g.n_lines))
@@ -42,7 +42,7 @@ def test_every_line_state_is_reachable_and_in_range():
 
 def test_items_follow_their_definitions(grid_file):
     g = grid_from_dict(PAPER_NODE)
-    vw = spaces.views(g)
+    vw = spaces.view_index(g)
     c = physics.circuit(g)
     lv = np.array([[0, 5, 2, 0]])
     v = physics.solve(c, lv)
@@ -63,7 +63,7 @@ def test_items_follow_their_definitions(grid_file):
 
 def test_state_and_action_round_trips():
     g = load_grid("B")
-    vw = spaces.views(g)
+    vw = spaces.view_index(g)
     rng = np.random.default_rng(1)
     ls = rng.integers(0, 1 << 30, size=(500, vw.owner.size)) % vw.kind
     s = spaces.node_states(vw, ls)
@@ -77,7 +77,7 @@ def test_state_and_action_round_trips():
 
 def test_first_line_is_most_significant():
     g = grid_from_dict(PAPER_NODE)
-    vw = spaces.views(g)
+    vw = spaces.view_index(g)
     a_views = np.flatnonzero(vw.owner == 0)
     np.testing.assert_array_equal(vw.state_mult[a_views], [12 * 18, 18, 1])
     np.testing.assert_array_equal(vw.action_mult[a_views], [9, 3, 1])
@@ -96,7 +96,7 @@ def test_rewards_and_cost():
 @pytest.mark.parametrize("grid", ["B"])
 def test_views_select_matches_full(grid):
     g = load_grid(grid)
-    vw = spaces.views(g)
+    vw = spaces.view_index(g)
     for i in range(g.n_dist):
         one = vw.select(np.array([i]))
         a = np.arange(int(g.n_actions[i]))[:, None]

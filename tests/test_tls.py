@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from dvf.cli import main as dvf_main
+from apps.cli import main as dvf_main
 from dvf.transport import free_tcp_endpoint
 from tests.test_deploy import run_grid_through_router
 from tests.test_distributed import ROOT

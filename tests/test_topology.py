@@ -8,12 +8,11 @@ import subprocess
 import numpy as np
 import pytest
 
-from orchestrator.config import load_experiment
-from orchestrator.engine import LocalEngine, RunSpec
-from orchestrator.experiment import cost_sha256
+from dvf.config import LineOutage, load_experiment
+from dvf.results import cost_sha256
+from engine.local import LocalEngine, RunSpec
 from plant import physics, spaces, topology
 from plant.grid import GridError, load_grid
-from plant.topology import LineOutage
 from tests.test_distributed import DVF, ROOT
 
 

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from apps import flags
+from dvf.errors import UsageError
 from dvf.transport import free_tcp_endpoint
 from plant.grid import load_grid
 
@@ -41,7 +45,7 @@ def resume(out_dir: Path) -> int:
         rows = json.loads((out_dir / "pids.json").read_text())
         assert isinstance(rows, list) and all({"role", "id", "argv"} <= set(r) for r in rows)
     except (OSError, ValueError, AssertionError):
-        raise ValueError(f"{out_dir / 'pids.json'}: missing or not a pids.json written by dvf up; "
+        raise UsageError(f"{out_dir / 'pids.json'}: missing or not a pids.json written by dvf up; "
                          f"give the --out directory of an earlier run") from None
     return _launch([{k: r[k] for k in ("role", "id", "argv")} for r in rows], out_dir)
 
@@ -92,3 +96,40 @@ def _stop(procs: list[subprocess.Popen], grace: float) -> None:
         if all(p.poll() is not None for p in procs):
             return
         deadline = time.monotonic() + 3.0
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    """Every process of one distributed run on this machine, as Zenoh peers on loopback."""
+    if args.resume is not None:
+        code = resume(Path(args.resume))
+        args.out = args.resume
+    elif args.grid is None:
+        raise UsageError("give --grid for a new run, or --resume DIR to continue a stopped one")
+    else:
+        code = _up_new(args)
+    if code == 0:
+        summary = json.loads((Path(args.out) / "summary.json").read_text())
+        run = summary["runs"][0]
+        print(f"{run['grid']}/{run['algorithm']} trial {run['trial']}: eval avg cost {run['eval_avg_cost']}, "
+              f"{summary.get('ticks_per_second')} ticks/s, cost_series_sha256 {run['cost_series_sha256'][:16]}...")
+    return code
+
+
+def _up_new(args: argparse.Namespace) -> int:
+    rc = flags.run_config(args)
+    args.run_id = rc.run_id
+    if args.checkpoint_dir is None:
+        # A fresh run: checkpoints of an earlier run in the same directory must not leak into it.
+        ckpt = Path(args.out) / "checkpoints"
+        shutil.rmtree(ckpt, ignore_errors=True)
+        args.checkpoint_dir = str(ckpt)
+    return up(rc.grid_file, flags.common_argv(args), Path(args.out))
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add `dvf up`."""
+    p = sub.add_parser("up", help="a whole distributed run on this machine (one process per distributor)")
+    flags.add_run(p, grid_required=False)
+    p.add_argument("--out", default="runs/up", help="output directory (default runs/up)")
+    p.add_argument("--resume", metavar="DIR", help="continue the stopped run in DIR (its pids.json and checkpoints)")
+    p.set_defaults(func=cmd_up)

@@ -7,10 +7,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dvf.config import ExperimentConfig
+from dvf.ticks import Timeline, act_and_value
 from node_agent import qlearning as ql
 from node_agent.agent import TabularAgents
 from node_agent.weights import weight_matrices
-from orchestrator.config import ExperimentConfig
 from plant import spaces, topology
 from plant.grid import Grid
 from plant.sim import PlantSim
@@ -25,25 +26,23 @@ class RunSpec:
 
 
 class LocalEngine:
-    """Plant and all nodes of B runs in one process, in the SPEC's act-then-learn tick order.
+    """Plant and all nodes of B runs in one process, in the tick order of dvf/ticks.py.
 
-    Tick t: the nodes hold x_t and a_t; the plant applies a_t, solves, gives rewards r_t and x';
-    each node takes V(x') and its next action a_{t+1} from its not yet updated table (from the
-    reset state instead of x' when an episode ends), then updates Q[x_t, a_t] with
-    sum_j WR_ij r_j + gamma * sum_j WV_ij V_j(x'_j).
+    Tick t: the plant applies a_t, solves, gives rewards r_t and x'; every node takes V(x') and
+    a_{t+1} from its not yet updated table (dvf.ticks.act_and_value), then updates Q[x_t, a_t]
+    with sum_j WR_ij r_j + gamma * sum_j WV_ij V_j(x'_j).
     """
 
     def __init__(self, grid: Grid, cfg: ExperimentConfig, runs: list[RunSpec]) -> None:
         self.grid, self.cfg, self.runs = grid, cfg, runs
-        p = cfg.protocol
+        self.timeline = Timeline(cfg.protocol, cfg.learning)
         trials = np.array([r.trial for r in runs])
-        self.agents = TabularAgents(grid.n_states, grid.n_actions, np.arange(grid.n_dist), p.seed, trials,
-                                    cfg.learning, p.learn_steps)
-        self.plant = PlantSim(grid, p.seed, trials, cfg.outages)
+        self.agents = TabularAgents(grid.n_states, grid.n_actions, np.arange(grid.n_dist), trials, self.timeline)
+        self.plant = PlantSim(grid, cfg.protocol.seed, trials, cfg.outages)
         self._topology_ticks = set(topology.changes(self.plant.outages))
         self._set_weights(0)
         self.tick = 0
-        self.cost = np.zeros((len(runs), p.total_steps))
+        self.cost = np.zeros((len(runs), self.timeline.total))
         self.plant.reset(0)
         self.s = self.plant.node_states
         self.a, _ = self.agents.act(0, self.s)
@@ -59,36 +58,30 @@ class LocalEngine:
 
     def step(self) -> np.ndarray:
         """Run one tick for every run; returns the step costs (B,)."""
-        t, p, vw = self.tick, self.cfg.protocol, self.plant.views
+        t, tl = self.tick, self.timeline
         if t in self._topology_ticks:
             self._set_weights(t)
-        self.plant.apply(spaces.requests(vw, self.a), t)
+        self.plant.apply(spaces.requests(self.plant.views, self.a), t)
         r_t = self.plant.rewards
         s_tp1 = self.plant.node_states
         cost = spaces.step_cost(r_t)
         self.cost[:, t] = cost
-        if t + 1 < p.total_steps:
-            if (t + 1) % p.episode_steps == 0:
-                v_tp1 = self.agents.values(s_tp1)
-                self.plant.reset(t + 1)
-                s_act = self.plant.node_states
-                a_tp1, _ = self.agents.act(t + 1, s_act)
-            else:
-                s_act = s_tp1
-                a_tp1, v_tp1 = self.agents.act(t + 1, s_act)
-        else:
-            v_tp1, s_act, a_tp1 = self.agents.values(s_tp1), s_tp1, self.a
-        if t < p.learn_steps:
+        s_reset = None
+        if tl.resets_after(t):
+            self.plant.reset(t + 1)
+            s_reset = self.plant.node_states
+        a_tp1, v_tp1 = act_and_value(self.agents, t + 1, s_tp1, s_reset, tl.is_final(t + 1))
+        if tl.learns(t):
             self.agents.learn(t, self.s, self.a, ql.weighted_sum(self.wr, r_t), ql.weighted_sum(self.wv, v_tp1))
-        self.s, self.a = s_act, a_tp1
+        if a_tp1 is not None:
+            self.s, self.a = s_tp1 if s_reset is None else s_reset, a_tp1
         self.tick = t + 1
         return cost
 
     def run(self, progress: Callable[[int], None] | None = None, every: int = 1000) -> np.ndarray:
         """Run every remaining tick; returns the cost series (B, T)."""
-        total = self.cfg.protocol.total_steps
-        while self.tick < total:
+        while self.tick < self.timeline.total:
             self.step()
-            if progress is not None and (self.tick % every == 0 or self.tick == total):
+            if progress is not None and (self.tick % every == 0 or self.tick == self.timeline.total):
                 progress(self.tick)
         return self.cost

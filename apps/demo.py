@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 
-from orchestrator.config import load_experiment
-from orchestrator.engine import LocalEngine, RunSpec
-from orchestrator.experiment import cost_sha256
-from orchestrator.launcher import up
+from apps.launcher import up
+from dvf.config import load_experiment
+from dvf.results import cost_sha256
+from engine.local import LocalEngine, RunSpec
 from plant.grid import load_grid
 from plant.oracle import oracle
 
@@ -69,3 +70,18 @@ def _plot(path: Path, cost: np.ndarray, learn_steps: int, best: float) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Learn grid B over Zenoh and compare with the in-process engine and the local baseline."""
+    return demo(Path(args.out), args.grid, args.learn_steps, args.eval_steps)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add `dvf demo`."""
+    p = sub.add_parser("demo", help="learn grid B over Zenoh; compare with the engine and the local baseline")
+    p.add_argument("--grid", default="B", help="grid (default B)")
+    p.add_argument("--learn-steps", dest="learn_steps", type=int, default=15000, help="learning ticks (default 15000)")
+    p.add_argument("--eval-steps", dest="eval_steps", type=int, default=3000, help="evaluation ticks (default 3000)")
+    p.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
+    p.set_defaults(func=cmd_demo)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import argparse
 import threading
 
+from apps import flags
 from dvf.health import Heartbeat
 from dvf.service import Stop, install_signal_handlers
 from dvf.transport import TransportConfig, open_session
@@ -26,4 +28,15 @@ def main(tc: TransportConfig) -> int:
         return 0
     finally:
         session.close()
-    return 0
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    """A Zenoh router (for client-mode deployments)."""
+    return main(flags.transport_config(args))
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add `dvf router`."""
+    p = sub.add_parser("router", help="a Zenoh router for client-mode deployments (compose, many hosts)")
+    flags.add_transport(p, mode="router")
+    p.set_defaults(func=cmd_router)

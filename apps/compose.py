@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+import sys
+from pathlib import Path
 
+from dvf.errors import UsageError
 from plant.grid import load_grid
 
 ZENOHD_IMAGE = "eclipse/zenoh:1.10.2"  # the zenohd release that eclipse-zenoh 1.10.2 (our wire) speaks
@@ -96,3 +100,41 @@ def service_commands(text: str) -> dict[str, list[str]]:
         elif line.strip().startswith("command:") and current:
             cmds[current] = json.loads(line.split("command:", 1)[1].strip())
     return cmds
+
+
+def cmd_compose(args: argparse.Namespace) -> int:
+    """Write the docker-compose file of a grid, or the override that runs `dvf router` instead of zenohd."""
+    if args.router_override:
+        text = router_override_yaml()
+    elif not args.grid:
+        raise UsageError("compose needs --grid NAME (or --router-override for the router override file)")
+    else:
+        for flag, n in (("--learn-steps", args.learn_steps), ("--eval-steps", args.eval_steps),
+                        ("--checkpoint-every", args.checkpoint_every)):
+            if n < 1:
+                raise UsageError(f"{flag} must be >= 1, got {n}")
+        text = compose_yaml(args.grid, args.algorithm, args.learn_steps, args.eval_steps, router=args.router,
+                            checkpoint_every=args.checkpoint_every)
+    if args.out == "-":
+        sys.stdout.write(text)
+    else:
+        Path(args.out).write_text(text)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add `dvf compose`."""
+    p = sub.add_parser("compose", help="write the docker-compose file of a grid")
+    p.add_argument("--grid", help="grid name or path")
+    p.add_argument("--router", default="zenohd", choices=("zenohd", "dvf"),
+                   help="router service: the official eclipse/zenoh image (default) or `dvf router` from our image")
+    p.add_argument("--router-override", dest="router_override", action="store_true",
+                   help="write instead the override file that swaps zenohd for `dvf router`")
+    p.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=1000,
+                   help="ticks between checkpoints of every process (default 1000)")
+    p.add_argument("--algorithm", default="dvf", help="global, local, dreward or dvf (default dvf)")
+    p.add_argument("--learn-steps", dest="learn_steps", type=int, default=60000, help="learning ticks (default 60000)")
+    p.add_argument("--eval-steps", dest="eval_steps", type=int, default=60000, help="evaluation ticks (default 60000)")
+    p.add_argument("--out", default="-", help="file to write (default: standard output)")
+    p.set_defaults(func=cmd_compose)

@@ -5,10 +5,13 @@ Optionally over mutual TLS (certificates from deploy/gen-certs.sh).
 
 from __future__ import annotations
 
+import argparse
 import json
 import secrets
+from pathlib import Path
 
-from plant.grid import Grid
+from dvf.errors import UsageError
+from plant.grid import Grid, load_grid
 
 SUB = ["declare_subscriber"]
 LIVE_IN = ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
@@ -122,3 +125,59 @@ def client_config(user: str, password: str, connect: str, tls: dict | None = Non
 def dumps(doc: dict) -> str:
     """JSON (valid JSON5) text of a config document."""
     return json.dumps(doc, indent=2) + "\n"
+
+
+def cmd_acl(args: argparse.Namespace) -> int:
+    """Write a router config with users and access control, and one client config per process."""
+    g = load_grid(args.grid)
+    tls_dir = Path(args.tls_dir).resolve() if args.tls_dir else None
+    connect = args.connect or ("tls/router:7447" if tls_dir else "tcp/router:7447")
+    if args.listen.startswith("tls/") and tls_dir is None:
+        raise UsageError(f"--listen {args.listen} needs --tls-dir DIR with the certificates "
+                        f"(make them with: deploy/gen-certs.sh DIR)")
+    if tls_dir is not None:
+        for flag, ep in (("--listen", args.listen), ("--connect", connect)):
+            if not ep.startswith("tls/"):
+                raise UsageError(f"{flag} {ep}: with --tls-dir use a tls/ endpoint, e.g. tls/{ep.split('/', 1)[-1]}")
+        # Check every file before writing any, so a failed call leaves no half-made config behind.
+        names = tls_names(g)
+        missing = [p for p in [tls_dir / "ca.pem", *(tls_dir / f"{n}.{e}" for n in names for e in ("pem", "key"))]
+                   if not p.is_file()]
+        if missing:
+            force = "--force " if (tls_dir / "ca.pem").exists() else ""  # the script keeps an existing CA
+            raise UsageError(f"{missing[0]} is missing ({len(missing)} certificate files in all); make them with: "
+                            f"deploy/gen-certs.sh {force}{args.tls_dir} {' '.join(names)}")
+
+    def tls(name: str, side) -> dict | None:
+        # Absolute paths, like the dictionary file's: processes may start from any directory.
+        return side(*(str(tls_dir / f) for f in ("ca.pem", f"{name}.pem", f"{name}.key"))) if tls_dir else None
+
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    creds = credentials(g)
+    dictionary = out / "credentials.txt"
+    dictionary.write_text("".join(f"{u}:{p}\n" for u, p in creds.items()))
+    dictionary.chmod(0o600)
+    (out / "router.json5").write_text(dumps(router_config(g, args.listen, str(dictionary.resolve()),
+                                                                  tls("router", tls_listen))))
+    for user, password in creds.items():
+        path = out / f"{user}.json5"
+        path.write_text(dumps(client_config(user, password, connect, tls(user, tls_connect))))
+        path.chmod(0o600)
+    print(f"wrote {out}/router.json5 (start it with: dvf router --zenoh-config {out}/router.json5) and "
+          f"{len(creds)} client configs (give each process --mode client --zenoh-config {out}/<id>.json5)"
+          + (f"; mutual TLS with the certificates in {tls_dir}" if tls_dir else ""))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add `dvf acl`."""
+    p = sub.add_parser("acl", help="router and client zenoh configs: users, passwords, per-node access control")
+    p.add_argument("--grid", required=True, help="grid name or path")
+    p.add_argument("--out-dir", dest="out_dir", required=True, help="directory for the configs (keep it private)")
+    p.add_argument("--listen", default="tcp/0.0.0.0:7447", help="router endpoint (default tcp/0.0.0.0:7447)")
+    p.add_argument("--connect", help="endpoint clients connect to (default tcp/router:7447, with --tls-dir "
+                   "tls/router:7447)")
+    p.add_argument("--tls-dir", dest="tls_dir", help="certificates from deploy/gen-certs.sh DIR: mutual TLS on top "
+                   "of users and ACL (needs --listen tls/HOST:PORT)")
+    p.set_defaults(func=cmd_acl)

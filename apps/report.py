@@ -1,15 +1,20 @@
-"""Reports of experiments: the Table 1 markdown, Fig. 3-like cost curves and Fig. 2-like grid drawings."""
+"""`dvf experiment` and `dvf table`: engine runs and their reports (Table 1, Fig. 3 curves, Fig. 2 drawings)."""
 
 from __future__ import annotations
 
+import argparse
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-from node_agent.weights import ALGORITHM_NAMES, ALGORITHMS
+from apps import flags
+from dvf.config import ALGORITHMS
 from plant.grid import Grid
 
-# The paper's Table 1 as far as our copy has it (SPEC section 10): (mean, ci95, rank); None = lost.
+ALGORITHM_NAMES = {"global": "Global reward", "local": "Local", "dreward": "Dist. reward", "dvf": "Dist. value fn"}
+
+# The paper's Table 1 as far as our copy has it (docs/model.md section 11): (mean, ci95, rank); None = lost.
 PAPER_TABLE: dict[str, dict[str, tuple[float | None, float | None, int]]] = {
     "A": {"global": (4.55, 1.22, 1), "local": (41.67, 0.39, 4), "dreward": (41.00, 0.30, 3), "dvf": (17.17, 5.87, 2)},
     "B": {"global": (0.79, 0.28, 3), "local": (193.33, 3.22, 4), "dreward": (0.65, 0.57, 2), "dvf": (0.32, 0.07, 1)},
@@ -124,3 +129,70 @@ def draw_grid(path: Path, grid: Grid) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    """Run algorithms x trials on one grid with the in-process engine."""
+    from dvf.results import format_table, summarize, write_summary
+    from engine.experiment import run_experiment
+    from plant.grid import load_grid
+
+    cfg = flags.experiment_config(args)
+    load_grid(args.grid)  # validate before spawning workers
+    records, curves, wall = run_experiment(cfg, [args.grid], cfg.algorithms, cfg.protocol.trials,
+                                           workers=args.workers, show_progress=not args.quiet)
+    path = write_summary(Path(args.out), cfg, records, wall, curves)
+    print(format_table(summarize(records), cfg.algorithms))
+    steps = len(records) * cfg.protocol.total_steps
+    print(f"{len(records)} runs, {steps} run-ticks in {wall:.1f} s ({steps / wall:,.0f} run-ticks/s); wrote {path}")
+    return 0
+
+
+def cmd_table(args: argparse.Namespace) -> int:
+    """Run the paper's whole experiment on all grids and write Table 1, Fig. 3 and Fig. 2 likes."""
+    from dvf.results import format_table, summarize, write_summary
+    from engine.experiment import run_experiment
+    from plant.grid import load_grid
+    from plant.oracle import oracle
+
+    cfg = flags.experiment_config(args)
+    given = [g.strip() for g in args.grids.split(",")] if args.grids else list(cfg.grids)
+    loaded = {g.name: g for g in map(load_grid, given)}  # results and files carry each grid's name
+    grids = list(loaded)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    records, curves, wall = run_experiment(cfg, [str(g.source) for g in loaded.values()], cfg.algorithms,
+                                           cfg.protocol.trials, workers=args.workers, show_progress=not args.quiet)
+    orc = {g: asdict(oracle(loaded[g])) for g in grids}
+    write_summary(out, cfg, records, wall, curves, extra={"oracle": orc})
+    table = summarize(records)
+    (out / "table.md").write_text(table_markdown(table, orc))
+    for g in grids:
+        labels = [f"{r.algorithm}:{r.trial}" for r in records if r.grid == g]
+        plot_costs(out / f"fig3_{g}.png", g, curves[g], labels, 100, cfg.protocol.learn_steps,
+                          orc[g]["best_cost"])
+        draw_grid(out / f"grid_{g}.png", loaded[g])
+    print(format_table(table, cfg.algorithms))
+    print(f"wrote {out / 'table.md'}, {out / 'summary.json'}, fig3_*.png and grid_*.png in {wall:.1f} s")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add `dvf experiment` and `dvf table`."""
+    p = sub.add_parser("experiment", help="algorithms x trials on one grid, in process")
+    p.add_argument("--grid", required=True, help=flags.GRID_HELP)
+    p.add_argument("--algorithms", help="comma list of global,local,dreward,dvf (default all)")
+    flags.add_protocol(p)
+    p.add_argument("--out", default="runs/experiment", help="output directory (default runs/experiment)")
+    p.add_argument("--workers", type=int, help="worker processes (default: one per core)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_experiment)
+
+    p = sub.add_parser("table", help="the paper's Table 1 on all grids, with plots")
+    p.add_argument("--grids", help="comma list of grids (default A,B,C,D)")
+    p.add_argument("--algorithms", help="comma list of global,local,dreward,dvf (default all)")
+    flags.add_protocol(p)
+    p.add_argument("--out", default="runs/table", help="output directory (default runs/table)")
+    p.add_argument("--workers", type=int, help="worker processes (default: one per core)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_table)

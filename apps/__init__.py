@@ -1,0 +1,1 @@
+"""The commands people run: the CLI, dvf up, the demo, reports and the deployment tools."""

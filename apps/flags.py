@@ -1,0 +1,124 @@
+"""Flag groups that several commands share, and the configs they build (protocol, run, transport)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from dvf import wire
+from dvf.config import PAPER, ExperimentConfig, RunConfig, check_algorithm, load_experiment
+from dvf.errors import UsageError
+from dvf.transport import TransportConfig
+from plant.grid import load_grid
+
+GRID_HELP = "grid name (A, B, C, D) or path to a grid TOML"
+
+
+def add_protocol(p: argparse.ArgumentParser, trials: bool = True) -> None:
+    """--config, --seed, [--trials], --learn-steps, --eval-steps, --episode-steps, --set."""
+    p.add_argument("--config", type=Path, default=None,
+                   help="experiment TOML (default configs/experiments/paper.toml)")
+    p.add_argument("--seed", type=int, help="root seed of all random draws (default from config: 0)")
+    if trials:
+        p.add_argument("--trials", type=int, help="trials per grid and algorithm (default 10)")
+    p.add_argument("--learn-steps", dest="learn_steps", type=int, help="learning ticks (default 60000)")
+    p.add_argument("--eval-steps", dest="eval_steps", type=int, help="evaluation ticks (default 60000)")
+    p.add_argument("--episode-steps", dest="episode_steps", type=int, help="ticks per episode (default 300)")
+    p.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE",
+                   help="override any config field, e.g. --set learning.gamma=0.9 (repeatable)")
+
+
+def experiment_config(args: argparse.Namespace) -> ExperimentConfig:
+    """The experiment of --config (default: the paper's) with the protocol flags and --set applied."""
+    if getattr(args, "config", None) is None:
+        args.config = PAPER
+    over = list(args.set or [])
+    for flag, key in (("learn_steps", "protocol.learn_steps"), ("eval_steps", "protocol.eval_steps"),
+                      ("seed", "protocol.seed"), ("trials", "protocol.trials"),
+                      ("episode_steps", "protocol.episode_steps")):
+        val = getattr(args, flag, None)
+        if val is not None:
+            over.append(f"{key}={val}")
+    if getattr(args, "algorithms", None):
+        over.append(f"algorithms={args.algorithms}")
+    return load_experiment(args.config, over)
+
+
+def add_run(p: argparse.ArgumentParser, grid_required: bool = True) -> None:
+    """The flags every process of one distributed run is started with."""
+    p.add_argument("--grid", required=grid_required, help=GRID_HELP)
+    p.add_argument("--algorithm", default="dvf", help="global, local, dreward or dvf (default dvf)")
+    p.add_argument("--trial", type=int, default=0, help="trial index: selects the random streams (default 0)")
+    add_protocol(p, trials=False)
+    p.add_argument("--run-id", dest="run_id", help="key prefix dvf/<run-id>/ (default GRID-ALGORITHM-sSEED-tTRIAL)")
+    p.add_argument("--tick-timeout", dest="tick_timeout", type=float, default=5.0,
+                   help="seconds a tick waits for a missing message before treating its sender as holding (default 5)")
+    p.add_argument("--start-timeout", dest="start_timeout", type=float, default=60.0,
+                   help="seconds the orchestrator waits for every process to be ready (default 60)")
+    p.add_argument("--checkpoint-dir", dest="checkpoint_dir",
+                   help="checkpoint directory; a node restores its table from it on start (dvf up: OUT/checkpoints)")
+    p.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=0,
+                   help="ticks between checkpoints; 0 = only when the process stops (default 0)")
+
+
+def run_config(args: argparse.Namespace) -> RunConfig:
+    """The run config of the run flags, every value checked; UsageError (one line) for a bad one."""
+    check_algorithm(args.algorithm)
+    grid = load_grid(args.grid)
+    cfg = experiment_config(args)
+    if args.trial < 0:
+        raise UsageError("--trial must be >= 0")
+    if args.checkpoint_every < 0:
+        raise UsageError("--checkpoint-every must be >= 0")
+    rc = RunConfig.of(grid, args.algorithm, args.trial, cfg, args.run_id, tick_timeout_s=args.tick_timeout,
+                      start_timeout_s=args.start_timeout, checkpoint_dir=args.checkpoint_dir,
+                      checkpoint_every=args.checkpoint_every)
+    check_run_id(rc.run_id)
+    return rc
+
+
+def check_run_id(run_id: str) -> str:
+    """The run id if it can be a key prefix, else UsageError naming the characters to avoid."""
+    try:
+        wire.Keys(run_id)
+    except wire.WireError as e:
+        raise UsageError(f"--run-id: {e}") from None
+    return run_id
+
+
+def common_argv(args: argparse.Namespace) -> list[str]:
+    """The run flags, as a command line that every process of `dvf up` is started with."""
+    out = ["--grid", str(args.grid), "--algorithm", args.algorithm, "--trial", str(args.trial)]
+    for flag, val in (("--config", args.config), ("--seed", args.seed), ("--learn-steps", args.learn_steps),
+                      ("--eval-steps", args.eval_steps), ("--episode-steps", args.episode_steps),
+                      ("--run-id", args.run_id), ("--tick-timeout", args.tick_timeout),
+                      ("--start-timeout", args.start_timeout), ("--checkpoint-dir", args.checkpoint_dir),
+                      ("--checkpoint-every", args.checkpoint_every or None)):
+        if val is not None:
+            out += [flag, str(val)]
+    for s in args.set or []:
+        out += ["--set", s]
+    return out
+
+
+def add_transport(p: argparse.ArgumentParser, mode: str = "peer") -> None:
+    """How a process joins the Zenoh network."""
+    p.add_argument("--mode", default=mode, choices=("peer", "client", "router"), help=f"zenoh mode (default {mode})")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)")
+    p.add_argument("--lease-ms", dest="lease_ms", type=int, default=1000,
+                   help="zenoh lease in ms: how soon others notice this process gone (default 1000)")
+    p.add_argument("--connect-timeout", dest="connect_timeout", type=float, default=10.0,
+                   help="seconds to wait for a --connect endpoint to answer (default 10)")
+    p.add_argument("--zenoh-config", dest="zenoh_config", help="zenoh JSON5 file applied first (TLS, ACL, users)")
+    p.add_argument("--health-file", dest="health_file", metavar="PATH",
+                   help="touch PATH every second while connected (for `python -m dvf.health PATH`)")
+
+
+def transport_config(args: argparse.Namespace) -> TransportConfig:
+    """The transport config of the transport flags."""
+    return TransportConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect),
+                           lease_ms=args.lease_ms, connect_timeout_s=args.connect_timeout,
+                           config_file=args.zenoh_config, health_file=args.health_file)

@@ -1,0 +1,117 @@
+"""`dvf grid`, `dvf oracle` and `dvf solve`: look at a grid file, its best static setting and its voltages."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import asdict
+
+from apps.flags import GRID_HELP
+from dvf.errors import UsageError
+
+
+def cmd_oracle(args: argparse.Namespace) -> int:
+    """Best static resistor setting of a grid (the lower bound) and the cost of random settings."""
+    from plant.grid import load_grid
+    from plant.oracle import oracle
+
+    g = load_grid(args.grid)
+    res = oracle(g, restarts=args.restarts)
+    if args.json:
+        print(json.dumps(asdict(res)))
+        return 0
+    print(f"grid {g.name}: {g.n_lines} lines, {res.n_settings:,} settings, search: {res.method}")
+    print(f"  best static setting   cost {res.best_cost:.4f} per step at levels {','.join(map(str, res.best_level))}")
+    print(f"  all resistors minimum cost {res.all_min_cost:.4f}")
+    print(f"  random settings       cost {res.random_cost_mean:.2f} ± {res.random_cost_std:.2f} (sd, n={res.n_random})")
+    return 0
+
+
+def cmd_solve(args: argparse.Namespace) -> int:
+    """Voltages of every distributor and city for one resistor setting."""
+    import numpy as np
+
+    from plant import physics, spaces
+    from plant.grid import load_grid
+
+    g = load_grid(args.grid)
+    if args.resistance_index is None:
+        level = g.line_level.copy()
+    else:
+        try:
+            level = np.array([int(x) for x in args.resistance_index.split(",")], dtype=np.int64)
+        except ValueError:
+            raise UsageError(f"--resistance-index {args.resistance_index!r}: give {g.n_lines} integers "
+                            f"separated by commas, one per line in ascending line id") from None
+        if level.size != g.n_lines:
+            raise UsageError(f"--resistance-index has {level.size} values but grid {g.name} has {g.n_lines} lines "
+                            f"(ids {', '.join(map(str, g.line_ids))}); give one per line")
+        bad = np.flatnonzero((level < 0) | (level >= g.physics.n_levels))
+        if bad.size:
+            raise UsageError(f"--resistance-index: level {level[bad[0]]} of line {g.line_ids[bad[0]]} out of range; "
+                            f"use 0..{g.physics.n_levels - 1}")
+    v = physics.solve(physics.circuit(g), level[None])[0]
+    short = spaces.shortfall_volt(g, v[None])[0]
+    res = {
+        "grid": g.name,
+        "resistance_index": level.tolist(),
+        "resistance_ohm": g.resistance_ohm(level).tolist(),
+        "voltage_volt": {n: float(v[i]) for i, n in enumerate(g.bus_names[: g.n_unknown])},
+        "shortfall_volt": {c: float(short[k]) for k, c in enumerate(g.cities)},
+        "cost": float(short.sum()),
+    }
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    for n, val in res["voltage_volt"].items():
+        extra = ""
+        if n in g.cities:
+            k = g.cities.index(n)
+            extra = f"   wants {g.city_v_des_volt[k]:g} V, short {short[k]:.4f} V"
+        print(f"{n:>8} {val:12.6f} V{extra}")
+    print(f"cost per step {res['cost']:.6f}")
+    return 0
+
+
+def cmd_grid(args: argparse.Namespace) -> int:
+    """Validate and describe a grid."""
+    from plant.grid import LineKind, load_grid
+
+    g = load_grid(args.grid)
+    kinds = g.line_kind
+    print(f"grid {g.name} ({g.source}): {g.description}")
+    print(f"  {g.n_dist} distributors, {g.n_city} cities, {g.n_prov} providers, {g.n_lines} lines")
+    print(f"  {'node':>6} {'lines':<28} {'states':>8} {'actions':>8} {'Q entries':>10}  neighbours")
+    for i, d in enumerate(g.distributors):
+        mine = [li for li in range(g.n_lines) if g.line_a[li] == i or g.line_b[li] == i]
+        desc = []
+        for li in mine:
+            other = g.line_b[li] if g.line_a[li] == i else g.line_a[li]
+            desc.append(f"{g.line_ids[li]}:{g.bus_names[other]}")
+        nb = ",".join(g.distributors[j] for j in g.neighbours[i]) or "-"
+        print(f"  {d:>6} {' '.join(desc):<28} {g.n_states[i]:>8} {g.n_actions[i]:>8} "
+              f"{g.n_states[i] * g.n_actions[i]:>10}  {nb}")
+    n_kind = {k.name.lower(): int((kinds == k).sum()) for k in LineKind}
+    print(f"  line kinds: {n_kind}")
+    print(f"  Q-table memory: {g.table_entries * 4 / 2**20:.2f} MiB per run (float32)")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the grid commands."""
+    p = sub.add_parser("oracle", help="best static setting of a grid and the cost of random ones")
+    p.add_argument("--grid", required=True, help=GRID_HELP)
+    p.add_argument("--restarts", type=int, default=200, help="local-search restarts on large grids (default 200)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_oracle)
+
+    p = sub.add_parser("solve", help="voltages of a grid at one resistor setting")
+    p.add_argument("--grid", required=True, help=GRID_HELP)
+    p.add_argument("--resistance-index", dest="resistance_index",
+                   help="one level 0..5 per line, in ascending line id, comma separated (default: the file's)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_solve)
+
+    p = sub.add_parser("grid", help="validate and describe a grid")
+    p.add_argument("--grid", required=True, help=GRID_HELP)
+    p.set_defaults(func=cmd_grid)

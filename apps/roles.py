@@ -1,0 +1,53 @@
+"""`dvf plant`, `dvf node` and `dvf orchestrator`: the three processes of a distributed run, one per host if need be."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from apps import flags
+from plant.grid import load_grid
+
+
+def cmd_plant(args: argparse.Namespace) -> int:
+    """The plant process of a distributed run."""
+    from plant.service import main
+
+    return main(flags.transport_config(args), flags.run_config(args))
+
+
+def cmd_node(args: argparse.Namespace) -> int:
+    """One distributor process of a distributed run."""
+    from node_agent.service import main
+
+    rc = flags.run_config(args)
+    load_grid(rc.grid_file).node_index(args.id)
+    return main(flags.transport_config(args), rc, args.id)
+
+
+def cmd_orchestrator(args: argparse.Namespace) -> int:
+    """The orchestrator process of a distributed run."""
+    from orchestrator.service import main
+
+    return main(flags.transport_config(args), flags.run_config(args), Path(args.out), progress=not args.quiet)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the three role commands."""
+    p = sub.add_parser("orchestrator", help="the orchestrator process of a distributed run")
+    flags.add_run(p)
+    flags.add_transport(p)
+    p.add_argument("--out", default="runs/up", help="output directory (default runs/up)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_orchestrator)
+
+    p = sub.add_parser("plant", help="the plant process of a distributed run")
+    flags.add_run(p)
+    flags.add_transport(p)
+    p.set_defaults(func=cmd_plant)
+
+    p = sub.add_parser("node", help="one distributor process of a distributed run")
+    p.add_argument("--id", required=True, help="distributor id, e.g. D2")
+    flags.add_run(p)
+    flags.add_transport(p)
+    p.set_defaults(func=cmd_node)

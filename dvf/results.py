@@ -1,0 +1,104 @@
+"""Results of runs: the record of one run, summary.json (its schema) and the mean and CI table."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+from dvf.config import ExperimentConfig
+
+SUMMARY_SCHEMA = 1
+CURVE_STRIDE = 100  # ticks between samples of the saved cumulative-cost curves
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """One run's outcome, as written to summary.json."""
+
+    grid: str
+    algorithm: str
+    trial: int
+    seed: int
+    learn_steps: int
+    eval_steps: int
+    eval_avg_cost: float | None
+    learn_avg_cost: float | None
+    cost_series_sha256: str
+
+
+def cost_sha256(cost: np.ndarray) -> str:
+    """SHA-256 of a per-tick cost series as float64 little-endian bytes."""
+    return hashlib.sha256(np.ascontiguousarray(cost, dtype="<f8").tobytes()).hexdigest()
+
+
+def record(grid: str, algorithm: str, trial: int, cfg: ExperimentConfig, cost: np.ndarray) -> RunRecord:
+    """The summary record of one run from its full cost series."""
+    p = cfg.protocol
+    learn, ev = cost[: p.learn_steps], cost[p.learn_steps :]
+    return RunRecord(grid, algorithm, trial, p.seed, p.learn_steps, p.eval_steps,
+                     float(ev.mean()) if ev.size else None, float(learn.mean()) if learn.size else None,
+                     cost_sha256(cost))
+
+
+def summarize(records: list[RunRecord]) -> dict[str, dict[str, dict]]:
+    """Mean evaluation cost and 95% Student-t CI per grid and algorithm."""
+    out: dict[str, dict[str, dict]] = {}
+    for r in records:
+        out.setdefault(r.grid, {}).setdefault(r.algorithm, {"costs": []})["costs"].append(r.eval_avg_cost)
+    for algs in out.values():
+        for cell in algs.values():
+            c = np.array([x for x in cell.pop("costs") if x is not None], dtype=np.float64)
+            cell["n"] = int(c.size)
+            cell["mean"] = float(c.mean()) if c.size else None
+            half = float(stats.t.ppf(0.975, c.size - 1) * c.std(ddof=1) / np.sqrt(c.size)) if c.size > 1 else None
+            cell["ci95"] = half
+    return out
+
+
+def write_summary(out_dir: Path, cfg: ExperimentConfig, records: list[RunRecord], wall_s: float,
+                  curves: dict[str, np.ndarray] | None = None, extra: dict | None = None) -> Path:
+    """Write summary.json (and curves.npz) into out_dir; returns the summary path."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "schema": SUMMARY_SCHEMA,
+        "engine": "local",
+        "config": asdict(cfg),
+        "wall_seconds": round(wall_s, 3),
+        "runs": [asdict(r) for r in records],
+        "table": summarize(records),
+        **(extra or {}),
+    }
+    path = out_dir / "summary.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(doc, indent=1))
+    os.replace(tmp, path)
+    if curves:
+        np.savez_compressed(out_dir / "curves.npz", stride=CURVE_STRIDE,
+                            **{f"{g}": c for g, c in curves.items()},
+                            **{f"{g}__runs": np.array([f"{r.algorithm}:{r.trial}" for r in records if r.grid == g])
+                               for g in curves})
+    return path
+
+
+def format_table(table: dict[str, dict[str, dict]], algorithms) -> str:
+    """Plain-text table: algorithms x grids, mean +- 95% CI of evaluation cost per step."""
+    grids = list(table)
+    head = f"{'algorithm':<16}" + "".join(f"{g:>20}" for g in grids)
+    lines = [head, "-" * len(head)]
+    for a in algorithms:
+        row = f"{a:<16}"
+        for g in grids:
+            c = table[g].get(a)
+            if c is None or c["mean"] is None:
+                row += f"{'-':>20}"
+            else:
+                ci = f" ± {c['ci95']:.2f}" if c["ci95"] is not None else ""
+                row += f"{c['mean']:.2f}{ci}".rjust(20)
+        lines.append(row)
+    return "\n".join(lines)
