@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-slow lint bench table clean
+.PHONY: demo test test-fast test-slow lint bench table clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -18,6 +18,11 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+# The tests that start no Zenoh session and no grid of processes (under 2 min): for the edit-test loop.
+test-fast: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q -m "not distributed and not slow"
 
 # The tests marked slow (docker-compose grids: about 5 min); CI runs them after `make test`.
 test-slow: $(STAMP)

@@ -46,7 +46,8 @@ class Keys:
 
     def __post_init__(self) -> None:
         if not self.run or any(c in self.run for c in "/*$?#") or self.run != self.run.strip():
-            raise WireError("bad-value", f"run id {self.run!r}: use letters, digits, '-' or '_' (no '/', '*', '$', '?', '#')")
+            raise WireError("bad-value",
+                            f"run id {self.run!r}: use letters, digits, '-' or '_' (no '/', '*', '$', '?', '#')")
 
     @property
     def base(self) -> str:

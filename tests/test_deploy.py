@@ -2,34 +2,34 @@
 
 from __future__ import annotations
 
-import json
 import os
+import queue
 import shutil
+import signal
 import subprocess
-import sys
+import time
 
 import pytest
+import zenoh
 
 from apps.cli import build_parser
 from apps.compose import HEALTH_FILE, OVERRIDE_FILE, compose_yaml, router_override_yaml, service_commands
-from dvf.config import ExperimentConfig, ProtocolConfig
-from dvf.results import cost_sha256
 from dvf.transport import free_tcp_endpoint
-from tests.test_distributed import ROOT, engine_run
-
-DVF = [sys.executable, "-m", "apps.cli"]
-
-
-def stop_all(procs: list[subprocess.Popen]) -> None:
-    """SIGTERM whatever still runs (a clean zenoh close), then SIGKILL what ignores it."""
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    for p in procs:
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            p.kill()
+from tests.helpers import (
+    DVF,
+    ROOT,
+    engine_sha256,
+    flag_value,
+    last_tick,
+    pid_of,
+    read_summary,
+    run_grid_through_router,
+    start_up,
+    steps_cfg,
+    stop_all,
+    stop_group,
+    wait_until,
+)
 
 
 def test_dvf_compose_reproduces_the_checked_in_files():
@@ -82,6 +82,7 @@ def test_the_compose_files_pass_docker_compose_config():
     assert "image: dvf:latest" in router and "- router" in router and "dvf.health" in router
 
 
+@pytest.mark.distributed
 @pytest.mark.timeout(240)
 def test_a_grid_runs_through_a_router_as_clients(tmp_path):
     ep = free_tcp_endpoint()
@@ -99,32 +100,12 @@ def test_a_grid_runs_through_a_router_as_clients(tmp_path):
             assert p.wait(timeout=30) == 0
     finally:
         stop_all(procs)
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    cost, _ = engine_run("B", "dreward", ExperimentConfig(protocol=ProtocolConfig(learn_steps=900, eval_steps=300)))
-    assert summary["runs"][0]["cost_series_sha256"] == cost_sha256(cost)
+    summary = read_summary(tmp_path)
+    assert summary["runs"][0]["cost_series_sha256"] == engine_sha256("B", "dreward", steps_cfg(900, 300))
 
 
-def _wait_port(endpoint: str, timeout: float = 20.0) -> None:
-    import socket
-    import time
-
-    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            with socket.create_connection((host, int(port)), timeout=0.5):
-                return
-        except OSError:
-            time.sleep(0.05)
-    raise AssertionError(f"nothing listens on {endpoint}")
-
-
+@pytest.mark.distributed
 def test_access_control_keeps_each_node_to_its_own_keys(tmp_path):
-    import queue
-    import time
-
-    import zenoh
-
     ep = free_tcp_endpoint()
     p = subprocess.run([*DVF, "acl", "--grid", "B", "--out-dir", str(tmp_path), "--listen", ep, "--connect", ep],
                        capture_output=True, text=True, timeout=60, cwd=ROOT)
@@ -166,6 +147,7 @@ def test_access_control_keeps_each_node_to_its_own_keys(tmp_path):
             s.close()
 
 
+@pytest.mark.distributed
 @pytest.mark.timeout(240)
 def test_a_grid_runs_through_a_router_with_access_control(tmp_path):
     ep = free_tcp_endpoint()
@@ -175,60 +157,23 @@ def test_a_grid_runs_through_a_router_with_access_control(tmp_path):
     run_grid_through_router(tmp_path, cfg, ep, "acl")
 
 
-def run_grid_through_router(tmp_path, cfg, ep: str, run_id: str) -> None:
-    """Grid B (dvf, 600 + 200 ticks) through `dvf router` with cfg/router.json5, every process a
-    client with its own cfg/<user>.json5; asserts the engine's exact cost series."""
-    run = ["--grid", "B", "--algorithm", "dvf", "--learn-steps", "600", "--eval-steps", "200", "--run-id", run_id]
-    procs = [subprocess.Popen([*DVF, "router", "--zenoh-config", str(cfg / "router.json5")], cwd=ROOT,
-                              stdout=subprocess.DEVNULL)]
-    try:
-        _wait_port(ep)  # a bare TCP connect (a TLS router only logs the failed handshake)
-        as_client = lambda u: ["--mode", "client", "--zenoh-config", str(cfg / f"{u}.json5")]  # noqa: E731
-        procs.append(subprocess.Popen([*DVF, "orchestrator", *run, *as_client("orchestrator"), "--out",
-                                       str(tmp_path / "out"), "--quiet"], cwd=ROOT))
-        procs.append(subprocess.Popen([*DVF, "plant", *run, *as_client("plant")], cwd=ROOT))
-        for d in ("D0", "D1", "D2", "D3"):
-            procs.append(subprocess.Popen([*DVF, "node", "--id", d, *run, *as_client(d)], cwd=ROOT))
-        assert procs[1].wait(timeout=200) == 0
-    finally:
-        stop_all(procs)
-    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
-    cost, _ = engine_run("B", "dvf", ExperimentConfig(protocol=ProtocolConfig(learn_steps=600, eval_steps=200)))
-    assert summary["runs"][0]["cost_series_sha256"] == cost_sha256(cost)
-
-
 @pytest.mark.parametrize("name", ["peer", "client", "router"])
 def test_shipped_zenoh_configs_load(name):
-    import zenoh
-
     conf = zenoh.Config.from_file(str(ROOT / "configs" / "zenoh" / f"{name}.json5"))
     assert name in conf.get_json("mode")
 
 
+@pytest.mark.distributed
 @pytest.mark.timeout(120)
 def test_dvf_watch_shows_a_running_grid(tmp_path):
-    import os
-    import signal
-    import time
-
-    up = subprocess.Popen([*DVF, "up", "--grid", "B", "--learn-steps", "20000", "--eval-steps", "0", "--out",
-                           str(tmp_path)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                          start_new_session=True)
+    up = start_up(tmp_path, "--grid", "B", "--learn-steps", "20000", "--eval-steps", "0")
     try:
-        deadline = time.monotonic() + 60
-        while not (tmp_path / "events.jsonl").exists() or '"cost"' not in (tmp_path / "events.jsonl").read_text():
-            assert time.monotonic() < deadline, "run did not start"
-            time.sleep(0.1)
-        orch = next(r for r in json.loads((tmp_path / "pids.json").read_text()) if r["role"] == "orchestrator")
-        ep = orch["argv"][orch["argv"].index("--listen") + 1]
+        assert wait_until(lambda: last_tick(tmp_path) >= 0, 60), "run did not start"
+        ep = flag_value(pid_of(tmp_path, "orchestrator")["argv"], "--listen")
         p = subprocess.run([*DVF, "watch", "--run-id", "B-dvf-s0-t0", "--mode", "peer", "--connect", ep,
                             "--seconds", "3"], capture_output=True, text=True, timeout=60, cwd=ROOT)
         assert p.returncode == 0, p.stderr
         last = p.stdout.strip().split("run B-dvf-s0-t0")[-1]
         assert "ticks/s" in last and "node/D2" in last and "plant/plant" in last and "V =" in last
     finally:
-        os.killpg(up.pid, signal.SIGINT)
-        try:
-            up.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.killpg(up.pid, signal.SIGKILL)
+        stop_group(up, signal.SIGINT)

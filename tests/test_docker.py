@@ -7,7 +7,6 @@ its checkpoint), a `docker kill`ed one started again by hand, and one cut off it
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import shutil
@@ -18,9 +17,7 @@ from pathlib import Path
 import pytest
 
 from apps.compose import ROUTER_PORT, compose_yaml
-from dvf.config import ExperimentConfig, ProtocolConfig
-from dvf.results import cost_sha256
-from tests.test_distributed import ROOT, engine_run
+from tests.helpers import ROOT, engine_sha256, read_events, read_summary, steps_cfg
 
 pytestmark = pytest.mark.slow
 
@@ -77,10 +74,7 @@ class Grid:
         return p.stdout.strip()
 
     def events(self) -> list[dict]:
-        path = self.runs / "B" / "events.jsonl"
-        if not path.exists():
-            return []
-        return [json.loads(line) for line in path.read_text().splitlines() if line.endswith("}")]
+        return read_events(self.runs / "B")
 
     def wait(self, cond, timeout: float, what: str):
         """Poll cond() (on events, container states) until truthy; fail naming `what` and the log tail."""
@@ -113,9 +107,8 @@ def test_docker_compose_up_learns_grid_b_like_the_engine(images, tmp_path):
         up = grid.compose("up", "--no-build", "--abort-on-container-exit", "--exit-code-from", "orchestrator",
                           timeout=400)
         assert up.returncode == 0, up.stdout[-3000:]
-        summary = json.loads((grid.runs / "B" / "summary.json").read_text())
-        cost, _ = engine_run("B", "dvf", ExperimentConfig(protocol=ProtocolConfig(learn_steps=900, eval_steps=300)))
-        assert summary["runs"][0]["cost_series_sha256"] == cost_sha256(cost)
+        summary = read_summary(grid.runs / "B")
+        assert summary["runs"][0]["cost_series_sha256"] == engine_sha256("B", "dvf", steps_cfg(900, 300))
     finally:
         grid.compose("down", "-v", "--remove-orphans")
 
@@ -176,7 +169,7 @@ def test_compose_grid_survives_a_crashed_a_killed_and_a_cut_off_node(images, tmp
         assert grid.inspect("orchestrator", "{{.State.ExitCode}}") == "0", grid.logs()
         events = grid.events()
         assert any(e["event"] == "done" for e in events)
-        summary = json.loads((grid.runs / "B" / "summary.json").read_text())
+        summary = read_summary(grid.runs / "B")
         run = summary["runs"][0]
         assert math.isfinite(run["eval_avg_cost"])
         assert summary["held_ticks"] > 0  # ticks ran on without the nodes that were down

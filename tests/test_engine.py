@@ -1,5 +1,7 @@
 """The in-process engine: batching, determinism, schedules, tie breaks, and that it learns."""
 
+import tracemalloc
+
 import numpy as np
 import pytest
 
@@ -8,7 +10,7 @@ from dvf.config import ExperimentConfig, LearningConfig, ProtocolConfig, load_ex
 from dvf.ticks import Timeline
 from engine.local import LocalEngine, RunSpec
 from node_agent import qlearning as ql
-from plant.grid import load_grid
+from plant.grid import available_grids, load_grid
 
 SHORT = ExperimentConfig(protocol=ProtocolConfig(learn_steps=900, eval_steps=300, episode_steps=300))
 
@@ -95,9 +97,18 @@ def test_learning_beats_a_random_policy_on_grid_b():
 
 
 def test_memory_of_the_tables_is_bounded():
-    for name in ("A", "B", "C", "D"):
+    # Measured, not computed: all that the engine allocates to build and step Table 1's batch of one grid
+    # (every algorithm x every trial, 40 runs) stays under 1.2 GB, its Q tables among it.
+    cfg = load_experiment()
+    specs = [RunSpec(a, t) for a in cfg.algorithms for t in range(cfg.protocol.trials)]
+    assert len(specs) == 40
+    for name in available_grids():
+        tracemalloc.start()
         try:
-            g = load_grid(name)
-        except Exception:  # noqa: BLE001 - grid not shipped yet
-            continue
-        assert g.table_entries * 4 * 40 < 1.2e9, name  # 40 runs of one grid under 1.2 GB
+            e = LocalEngine(load_grid(name), cfg, specs)
+            for _ in range(10):
+                e.step()
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert e.agents.q.nbytes < peak < 1.2e9, (name, e.agents.q.nbytes, peak)

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import hashlib
-import json
 import os
+import random
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -16,33 +15,27 @@ import msgpack
 import pytest
 
 from dvf import checkpoint, wire
-from dvf.config import ExperimentConfig, ProtocolConfig
-from dvf.results import cost_sha256
-from dvf.service import Service, wait_until
+from dvf.service import Service
 from dvf.transport import TransportConfig
-from tests.test_distributed import ROOT, _alive, engine_run
+from tests.helpers import (
+    DVF,
+    ROOT,
+    alive,
+    assert_every_tick_has_its_cost,
+    engine_sha256,
+    flag_value,
+    last_tick,
+    pid_of,
+    read_events,
+    read_pids,
+    read_summary,
+    start_up,
+    steps_cfg,
+    stop_group,
+    wait_until,
+)
 
-DVF = [sys.executable, "-m", "apps.cli"]
-
-
-def events(out: Path) -> list[dict]:
-    """The events written so far; a last line still being written is left for the next read."""
-    p = out / "events.jsonl"
-    if not p.exists():
-        return []
-    text = p.read_text()
-    lines = text.split("\n")
-    return [json.loads(x) for x in (lines if text.endswith("\n") else lines[:-1]) if x.strip()]
-
-
-def last_tick(out: Path) -> int:
-    ticks = [e["tick"] for e in events(out) if e["event"] == "cost"]
-    return max(ticks) if ticks else -1
-
-
-def start_up(out: Path, *args: str) -> subprocess.Popen:
-    return subprocess.Popen([*DVF, "up", *args, "--out", str(out)], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+pytestmark = pytest.mark.distributed
 
 
 class Run:
@@ -66,11 +59,12 @@ class Run:
             if p.poll() is None:
                 p.kill()
         if self.up.poll() is None:
-            os.killpg(self.up.pid, signal.SIGKILL)
+            stop_group(self.up)
 
 
-def pid_of(out: Path, ident: str) -> dict:
-    return next(r for r in json.loads((out / "pids.json").read_text()) if r["id"] == ident)
+def logged(out: Path, event: str, **fields) -> list[dict]:
+    """The logged events of this kind whose fields have these values, in order."""
+    return [e for e in read_events(out) if e["event"] == event and all(e.get(k) == v for k, v in fields.items())]
 
 
 def q_sha_of_checkpoint(path: Path) -> str:
@@ -86,8 +80,8 @@ def test_kill_9_and_rejoin_a_node(tmp_path):
         victim = pid_of(tmp_path, "D1")
         t_kill = time.time()
         os.kill(victim["pid"], signal.SIGKILL)
-        assert wait_until(lambda: any(e["event"] == "leave" and e.get("id") == "D1" for e in events(tmp_path)), 10)
-        leave = next(e for e in events(tmp_path) if e["event"] == "leave" and e.get("id") == "D1")
+        assert wait_until(lambda: logged(tmp_path, "leave", id="D1"), 10)
+        leave = logged(tmp_path, "leave", id="D1")[0]
         detect_s = leave["time"] - t_kill
         assert detect_s < 1.0, detect_s
         # The others go on ticking while D1 is gone, its lines held.
@@ -98,16 +92,16 @@ def test_kill_9_and_rejoin_a_node(tmp_path):
         sha_before = q_sha_of_checkpoint(ckpt)
         t_restart = time.time()
         restarted = run.restart(victim)
-        assert wait_until(lambda: any(e["event"] == "restore" and e["who"] == "node/D1" for e in events(tmp_path)), 30)
-        restore = next(e for e in events(tmp_path) if e["event"] == "restore" and e["who"] == "node/D1")
+        assert wait_until(lambda: logged(tmp_path, "restore", who="node/D1"), 30)
+        restore = logged(tmp_path, "restore", who="node/D1")[0]
         assert restore["q_sha256"] == sha_before  # the table after restore is the last checkpoint
-        assert wait_until(lambda: any(e["event"] == "joined" and e["who"] == "node/D1" for e in events(tmp_path)), 30)
-        joined = next(e for e in events(tmp_path) if e["event"] == "joined" and e["who"] == "node/D1")
+        assert wait_until(lambda: logged(tmp_path, "joined", who="node/D1"), 30)
+        joined = logged(tmp_path, "joined", who="node/D1")[0]
         rejoin_s = joined["time"] - t_restart
         assert run.up.wait(timeout=150) == 0
         restarted.wait(timeout=30)
-        summary = json.loads((tmp_path / "summary.json").read_text())
-        held = [e for e in events(tmp_path) if e["event"] == "cost" and "D1" in e.get("held", [])]
+        summary = read_summary(tmp_path)
+        held = [e for e in read_events(tmp_path) if e["event"] == "cost" and "D1" in e.get("held", [])]
         assert 0 < len(held) < 12000
         assert summary["nodes"]["D1"]["updates"] > 0
         print(f"loss detected in {detect_s * 1000:.1f} ms; rejoined {rejoin_s:.2f} s after the restart "
@@ -120,14 +114,14 @@ def test_sigterm_saves_the_table_and_a_restart_restores_it(tmp_path):
         assert wait_until(lambda: last_tick(tmp_path) > 600, 90)
         victim = pid_of(tmp_path, "D2")
         os.kill(victim["pid"], signal.SIGTERM)
-        assert wait_until(lambda: not _alive(victim["pid"]), 15)
+        assert wait_until(lambda: not alive(victim["pid"]), 15)
         ckpt = tmp_path / "checkpoints" / "node-D2.ckpt"
         _arrays, meta = checkpoint.load(ckpt)
         assert meta["tick"] > 600 and meta["id"] == "D2"
         sha = q_sha_of_checkpoint(ckpt)
         run.restart(victim)
-        assert wait_until(lambda: any(e["event"] == "restore" and e["who"] == "node/D2" for e in events(tmp_path)), 30)
-        restore = next(e for e in events(tmp_path) if e["event"] == "restore" and e["who"] == "node/D2")
+        assert wait_until(lambda: logged(tmp_path, "restore", who="node/D2"), 30)
+        restore = logged(tmp_path, "restore", who="node/D2")[0]
         assert restore["q_sha256"] == sha and restore["checkpoint_tick"] == meta["tick"]
         assert run.up.wait(timeout=150) == 0
 
@@ -176,15 +170,13 @@ def flood(endpoint: str, run: str, stop: threading.Event, sent: list) -> None:
 
 @pytest.mark.timeout(240)
 def test_a_flood_of_bad_messages_changes_nothing(tmp_path):
-    cfg = ExperimentConfig(protocol=ProtocolConfig(learn_steps=3000, eval_steps=500))
     up = start_up(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "3000", "--eval-steps", "500")
     stop, sent = threading.Event(), [0]
     th = None
     try:
         assert wait_until(lambda: (tmp_path / "pids.json").exists() and last_tick(tmp_path) >= 0, 60)
         orch = pid_of(tmp_path, "orchestrator")
-        endpoint = orch["argv"][orch["argv"].index("--listen") + 1]
-        run = orch["argv"][orch["argv"].index("--run-id") + 1]
+        endpoint, run = flag_value(orch["argv"], "--listen"), flag_value(orch["argv"], "--run-id")
         th = threading.Thread(target=flood, args=(endpoint, run, stop, sent), daemon=True)
         th.start()
         assert up.wait(timeout=200) == 0
@@ -193,10 +185,9 @@ def test_a_flood_of_bad_messages_changes_nothing(tmp_path):
         if th is not None:
             th.join(timeout=10)
         if up.poll() is None:
-            os.killpg(up.pid, signal.SIGKILL)
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    cost, _ = engine_run("B", "dvf", cfg)
-    assert summary["runs"][0]["cost_series_sha256"] == cost_sha256(cost)
+            stop_group(up)
+    summary = read_summary(tmp_path)
+    assert summary["runs"][0]["cost_series_sha256"] == engine_sha256("B", "dvf", steps_cfg(3000, 500))
     assert sent[0] > 50
     dropped = sum(sum(v.values()) for v in summary["bad_messages"].values())
     assert dropped > 50, summary["bad_messages"]
@@ -204,58 +195,44 @@ def test_a_flood_of_bad_messages_changes_nothing(tmp_path):
 
 @pytest.mark.timeout(300)
 def test_chaos_random_kills_restarts_and_bursts_of_bad_messages(tmp_path):
-    import random
-
     rnd = random.Random(7)
-    up = start_up(tmp_path, "--grid", "D", "--algorithm", "dvf", "--learn-steps", "9000", "--eval-steps", "0",
-                  "--checkpoint-every", "200", "--tick-timeout", "2")
     stop, sent = threading.Event(), [0]
-    restarted: list[subprocess.Popen] = []
     faults = []
     th = None
-    try:
-        assert wait_until(lambda: last_tick(tmp_path) > 300, 90), "run did not get going"
-        orch = pid_of(tmp_path, "orchestrator")
-        endpoint = orch["argv"][orch["argv"].index("--listen") + 1]
-        run = orch["argv"][orch["argv"].index("--run-id") + 1]
-        th = threading.Thread(target=flood, args=(endpoint, run, stop, sent), daemon=True)
-        th.start()
-        current = {r["id"]: r for r in json.loads((tmp_path / "pids.json").read_text()) if r["role"] == "node"}
-        for victim in rnd.sample(sorted(current), 3):
-            row = current[victim]
-            t0 = last_tick(tmp_path)
-            os.kill(row["pid"], signal.SIGKILL)
-            assert wait_until(lambda v=victim: sum(e["event"] == "leave" and e.get("id") == v
-                                                   for e in events(tmp_path)) > sum(f[0] == v for f in faults), 10)
-            assert wait_until(lambda t0=t0: last_tick(tmp_path) > t0 + 100, 30), "stalled after a kill"
-            ckpt = tmp_path / "checkpoints" / f"node-{victim}.ckpt"
-            sha = q_sha_of_checkpoint(ckpt)
-            p = subprocess.Popen(row["argv"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            restarted.append(p)
-            current[victim] = {**row, "pid": p.pid}
-            faults.append((victim, sha))
-            n_restores = sum(f[0] == victim for f in faults)
-            assert wait_until(lambda v=victim, n=n_restores: sum(e["event"] == "restore" and e["who"] == f"node/{v}"
-                                                                 for e in events(tmp_path)) >= n, 30)
-        assert up.wait(timeout=200) == 0
-    finally:
-        stop.set()
-        if th is not None:
-            th.join(timeout=10)
-        for p in restarted:
-            if p.poll() is None:
-                p.kill()
-        if up.poll() is None:
-            os.killpg(up.pid, signal.SIGKILL)
-    ev = events(tmp_path)
+    with Run(tmp_path, "--grid", "D", "--algorithm", "dvf", "--learn-steps", "9000", "--eval-steps", "0",
+             "--checkpoint-every", "200", "--tick-timeout", "2") as run:
+        try:
+            assert wait_until(lambda: last_tick(tmp_path) > 300, 90), "run did not get going"
+            orch = pid_of(tmp_path, "orchestrator")
+            endpoint, run_id = flag_value(orch["argv"], "--listen"), flag_value(orch["argv"], "--run-id")
+            th = threading.Thread(target=flood, args=(endpoint, run_id, stop, sent), daemon=True)
+            th.start()
+            current = {r["id"]: r for r in read_pids(tmp_path) if r["role"] == "node"}
+            for victim in rnd.sample(sorted(current), 3):
+                row = current[victim]
+                t0 = last_tick(tmp_path)
+                os.kill(row["pid"], signal.SIGKILL)
+                earlier = sum(f[0] == victim for f in faults)  # kills of this node before this one
+                assert wait_until(lambda v=victim, n=earlier: len(logged(tmp_path, "leave", id=v)) > n, 10)
+                assert wait_until(lambda t0=t0: last_tick(tmp_path) > t0 + 100, 30), "stalled after a kill"
+                sha = q_sha_of_checkpoint(tmp_path / "checkpoints" / f"node-{victim}.ckpt")
+                current[victim] = {**row, "pid": run.restart(row).pid}
+                faults.append((victim, sha))
+                assert wait_until(lambda v=victim, n=earlier: len(logged(tmp_path, "restore", who=f"node/{v}")) > n, 30)
+            assert run.up.wait(timeout=200) == 0
+        finally:
+            stop.set()
+            if th is not None:
+                th.join(timeout=10)
+    ev = read_events(tmp_path)
     restores = [e for e in ev if e["event"] == "restore"]
     for victim, sha in faults:  # every table after a restore is that node's last checkpoint
         assert any(e["who"] == f"node/{victim}" and e["q_sha256"] == sha for e in restores), victim
     assert sum(e["event"] == "leave" for e in ev) >= len(faults)
     assert any(e["event"] == "done" for e in ev)
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    summary = read_summary(tmp_path)
     assert sum(sum(v.values()) for v in summary["bad_messages"].values()) > 50
-    assert summary["runs"][0]["learn_avg_cost"] == summary["runs"][0]["learn_avg_cost"]  # not NaN: no tick lost
+    assert_every_tick_has_its_cost(tmp_path, summary)  # no tick lost
 
 
 @pytest.mark.timeout(240)
@@ -265,24 +242,21 @@ def test_the_plant_killed_and_restarted_resumes_from_its_checkpoint(tmp_path):
         assert wait_until(lambda: last_tick(tmp_path) > 1000, 90), "run did not get going"
         plant = pid_of(tmp_path, "plant")
         os.kill(plant["pid"], signal.SIGKILL)
-        assert wait_until(lambda: any(e["event"] == "leave" and e.get("role") == "plant" for e in events(tmp_path)), 10)
+        assert wait_until(lambda: logged(tmp_path, "leave", role="plant"), 10)
         _arrays, meta = checkpoint.load(tmp_path / "checkpoints" / "plant.ckpt")
         run.restart(plant)
-        assert wait_until(lambda: any(e["event"] == "restore" and e["who"] == "plant/plant"
-                                      for e in events(tmp_path)), 30)
-        restore = next(e for e in events(tmp_path) if e["event"] == "restore" and e["who"] == "plant/plant")
+        assert wait_until(lambda: logged(tmp_path, "restore", who="plant/plant"), 30)
+        restore = logged(tmp_path, "restore", who="plant/plant")[0]
         assert restore["checkpoint_tick"] == meta["tick"] and meta["tick"] % 300 == 0
         assert run.up.wait(timeout=180) == 0
-        summary = json.loads((tmp_path / "summary.json").read_text())
-        assert summary["runs"][0]["learn_avg_cost"] is not None  # every tick has its cost
-        rewinds = [e for e in events(tmp_path) if e["event"] == "rewind"]
+        summary = read_summary(tmp_path)
+        assert_every_tick_has_its_cost(tmp_path, summary)
+        rewinds = [e for e in read_events(tmp_path) if e["event"] == "rewind"]
         assert len({e["who"] for e in rewinds}) == 4  # every node followed the plant back
 
 
 @pytest.mark.timeout(240)
 def test_a_stopped_run_resumes_with_dvf_up_resume(tmp_path):
-    import math
-
     up = start_up(tmp_path, "--grid", "B", "--algorithm", "dreward", "--learn-steps", "5000", "--eval-steps", "1000",
                   "--checkpoint-every", "500")
     try:
@@ -291,16 +265,14 @@ def test_a_stopped_run_resumes_with_dvf_up_resume(tmp_path):
         up.wait(timeout=30)
     finally:
         if up.poll() is None:
-            os.killpg(up.pid, signal.SIGKILL)
+            stop_group(up)
     ck = tmp_path / "checkpoints"
     assert {p.name for p in ck.iterdir()} >= {"plant.ckpt", "orchestrator.ckpt", *(f"node-D{i}.ckpt" for i in range(4))}
     stopped_at = last_tick(tmp_path)
     p = subprocess.run([*DVF, "up", "--resume", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=200)
     assert p.returncode == 0, p.stderr[-2000:]
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    run = summary["runs"][0]
-    assert not math.isnan(run["learn_avg_cost"]) and not math.isnan(run["eval_avg_cost"])
-    ev = events(tmp_path)
+    assert_every_tick_has_its_cost(tmp_path, read_summary(tmp_path))
+    ev = read_events(tmp_path)
     who = {e["who"] for e in ev if e["event"] == "restore"}
     assert {"plant/plant", "orchestrator/orchestrator", "node/D0", "node/D3"} <= who
     assert last_tick(tmp_path) == 5999 and stopped_at < 5999
@@ -313,8 +285,6 @@ def test_resume_without_a_run_is_one_clear_line(tmp_path):
 
 @pytest.mark.timeout(240)
 def test_the_orchestrator_killed_and_restarted_finishes_the_run(tmp_path):
-    import math
-
     with Run(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "5000", "--eval-steps", "1000",
              "--checkpoint-every", "300") as run:
         assert wait_until(lambda: last_tick(tmp_path) > 1200, 90), "run did not get going"
@@ -324,7 +294,5 @@ def test_the_orchestrator_killed_and_restarted_finishes_the_run(tmp_path):
         restarted = run.restart(orch)
         assert restarted.wait(timeout=180) == 0
         run.up.wait(timeout=60)
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    run = summary["runs"][0]
-    assert not math.isnan(run["learn_avg_cost"]) and not math.isnan(run["eval_avg_cost"])
-    assert any(e["event"] == "restore" and e["who"] == "orchestrator/orchestrator" for e in events(tmp_path))
+    assert_every_tick_has_its_cost(tmp_path, read_summary(tmp_path))
+    assert logged(tmp_path, "restore", who="orchestrator/orchestrator")

@@ -3,11 +3,11 @@
 import pytest
 
 from plant.grid import GridError, available_grids, load_grid
-from tests.conftest import CHAIN3
+from tests.helpers import CHAIN3
 
 
 def test_shipped_grids_load():
-    assert {"A", "B", "C", "D"} <= set(available_grids()) or "B" in available_grids()
+    assert available_grids() == ["A", "B", "C", "D"]
     for name in available_grids():
         g = load_grid(name)
         assert g.n_dist >= 2 and g.n_city >= 1

@@ -10,7 +10,8 @@ import ast
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers import ROOT
+
 PACKAGES = ("dvf", "plant", "node_agent", "orchestrator", "engine", "apps")
 LAYERS = ("base", "domain", "runners", "apps", "cli")
 RUNNERS = {"plant/service.py", "node_agent/service.py", "orchestrator/service.py", "orchestrator/__init__.py"}

@@ -19,20 +19,20 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from tests.test_distributed import ROOT
+from tests.helpers import DVF, POLL_S, ROOT, read_summary, wait_until
+
+pytestmark = pytest.mark.distributed
 
 IP = shutil.which("ip") or "/usr/sbin/ip"
 PORT = 7447
 LEASE_MS = 500
 CUT_S = 3.0  # how long node D2's link stays down
 LEARN_STEPS = 9000
-POLL_S = 0.05
 RUN_FLAGS = ["--grid", "B", "--algorithm", "dvf", "--learn-steps", str(LEARN_STEPS), "--eval-steps", "0",
              "--checkpoint-every", "300", "--tick-timeout", "2", "--lease-ms", str(LEASE_MS)]
 HOSTS = {"orch": 1, "plant": 2, "D0": 10, "D1": 11, "D2": 12, "D3": 13}  # host -> last octet
@@ -79,10 +79,10 @@ class Lab:
             _ip("-n", ns, "link", "set", "eth0", "up")
 
     def start(self, host: str, argv: list[str], tag: str) -> subprocess.Popen:
-        """Run `python -m dvf.cli argv` in host's namespace, output to <tmp>/proc-<tag>.log."""
+        """Run `dvf argv` (the CLI as DVF starts it) in host's namespace, output to <tmp>/proc-<tag>.log."""
         f = (self.tmp / f"proc-{tag}.log").open("w")
         self.files.append(f)
-        p = subprocess.Popen([IP, "netns", "exec", self.ns(host), sys.executable, "-m", "apps.cli", *argv],
+        p = subprocess.Popen([IP, "netns", "exec", self.ns(host), *DVF, *argv],
                              cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
                              env=dict(os.environ, PYTHONUNBUFFERED="1"))
         self.procs.append(p)
@@ -169,15 +169,6 @@ class Events:
             time.sleep(POLL_S)
 
 
-def _until(cond, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(POLL_S)
-    return True
-
-
 def _is(event: str, **fields):
     return lambda e: e["event"] == event and all(e.get(k) == v for k, v in fields.items())
 
@@ -210,7 +201,7 @@ def test_separate_hosts_kill_9_restart_and_link_cut(lab, tmp_path):
         return ev.wait(lambda e: e["event"] == "cost" and e["tick"] > n, timeout, procs=[orch]) is not None
 
     assert ticks_past(350, 90), f"ticks did not flow across namespaces\n{_tail(tmp_path)}"
-    assert _until(ckpt.exists, 30), "D1 wrote no checkpoint"
+    assert wait_until(ckpt.exists, 30), "D1 wrote no checkpoint"
 
     # ---- fault 1: kill -9 node D1, then restart it with the same command line ----------------
     mark = len(ev.poll())
@@ -277,5 +268,5 @@ def test_separate_hosts_kill_9_restart_and_link_cut(lab, tmp_path):
     print(f"  during the cut: {len(stamps)} ticks completed, {all_held} held by every node, longest pause "
           f"{gap:.2f} s, other processes seen leaving: {others or 'none'}")
     print(f"D2 after the cut: {[e['event'] for e in d2_events][:10]}")
-    summary = json.loads((out / "summary.json").read_text())
+    summary = read_summary(out)
     assert summary["nodes"]["D2"]["updates"] > 0 and summary["nodes"]["D1"]["updates"] > 0

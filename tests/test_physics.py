@@ -5,7 +5,7 @@ import pytest
 
 from plant import physics, spaces
 from plant.grid import grid_from_dict, load_grid
-from tests.conftest import CHAIN3
+from tests.helpers import CHAIN3
 
 
 def test_series_chain_by_hand(grid_file):
@@ -36,8 +36,8 @@ def test_two_providers_feeding_one_node_by_hand():
     np.testing.assert_allclose(v[g.bus_index("C")], vd * 10 / 12, rtol=1e-12)
 
 
-def test_spec_worked_numbers_on_grid_b():
-    # SPEC section 9: all minimum 0.51, D0 greedy (line to D1 at max) 142.
+def test_worked_numbers_on_grid_b():
+    # docs/model.md section 10: all at minimum 0.51 (0.506), D0 greedy (line to D1 at max) 142 (142.25).
     g = load_grid("B")
     c = physics.circuit(g)
     lv = np.zeros((2, g.n_lines), dtype=np.int64)

@@ -1,4 +1,4 @@
-"""Local observations, state and action indices (SPEC sections 2-4)."""
+"""Local observations, state and action indices (docs/model.md sections 2-4)."""
 
 import numpy as np
 import pytest

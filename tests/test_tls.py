@@ -14,8 +14,7 @@ import zenoh
 
 from apps.cli import main as dvf_main
 from dvf.transport import free_tcp_endpoint
-from tests.test_deploy import run_grid_through_router
-from tests.test_distributed import ROOT
+from tests.helpers import ROOT, run_grid_through_router
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")
 GEN = ["bash", str(ROOT / "deploy" / "gen-certs.sh")]
@@ -89,6 +88,7 @@ def test_dvf_acl_refuses_tls_without_certificates(tmp_path, certs, capsys):
     assert "tls/0.0.0.0:7447" in capsys.readouterr().err
 
 
+@pytest.mark.distributed
 @pytest.mark.timeout(240)
 def test_a_grid_runs_through_a_tls_router_with_access_control(tmp_path, certs):
     ep, cfg = tls_deployment(tmp_path, certs)
@@ -106,6 +106,7 @@ def tls_router(tmp_path, certs):
         router.close()
 
 
+@pytest.mark.distributed
 @pytest.mark.timeout(60)
 def test_clients_without_a_trusted_certificate_are_refused(tls_router, certs):
     _, ep, cfg = tls_router
@@ -127,6 +128,7 @@ def test_clients_without_a_trusted_certificate_are_refused(tls_router, certs):
         ok.close()
 
 
+@pytest.mark.distributed
 @pytest.mark.timeout(60)
 def test_a_valid_certificate_does_not_lift_the_acl(tls_router, certs):
     router, _, cfg = tls_router

@@ -2,18 +2,16 @@
 
 from __future__ import annotations
 
-import json
 import subprocess
 
 import numpy as np
 import pytest
 
 from dvf.config import LineOutage, load_experiment
-from dvf.results import cost_sha256
 from engine.local import LocalEngine, RunSpec
 from plant import physics, spaces, topology
 from plant.grid import GridError, load_grid
-from tests.test_distributed import DVF, ROOT
+from tests.helpers import DVF, ROOT, engine_sha256, read_events, read_summary
 
 
 def test_an_open_line_carries_nothing_and_its_city_goes_dark():
@@ -80,6 +78,7 @@ def _with_outages(cfg, outages):
     return replace(cfg, outages=tuple(outages))
 
 
+@pytest.mark.distributed
 @pytest.mark.timeout(300)
 def test_distributed_run_with_an_outage_equals_the_engine(tmp_path):
     exp = tmp_path / "exp.toml"
@@ -91,11 +90,10 @@ def test_distributed_run_with_an_outage_equals_the_engine(tmp_path):
                         "--eval-steps", "400", "--out", str(tmp_path / "run")], capture_output=True, text=True,
                        timeout=280, cwd=ROOT)
     assert p.returncode == 0, p.stderr[-2000:]
-    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    e = LocalEngine(load_grid("D"), cfg, [RunSpec("dvf", 0)])
-    assert summary["runs"][0]["cost_series_sha256"] == cost_sha256(e.run()[0])
+    summary = read_summary(tmp_path / "run")
+    assert summary["runs"][0]["cost_series_sha256"] == engine_sha256("D", "dvf", cfg)
     assert summary["held_ticks"] == 0
-    ev = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    ev = read_events(tmp_path / "run")
     topo = [x for x in ev if x["event"] == "topology"]
     assert [x["tick"] for x in topo] == [500, 1300, 1400, 1450]
     assert topo[0]["open_lines"] == [6] and topo[1]["open_lines"] == []

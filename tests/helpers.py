@@ -1,0 +1,252 @@
+"""What several test modules share: paths, the `dvf` command, small grids, engine references, a run's
+files (events.jsonl, summary.json, pids.json), waiting with a deadline, and process clean-up.
+
+Test modules import from here (`from tests.helpers import ...`), never from one another.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dvf.config import ExperimentConfig, ProtocolConfig
+from dvf.results import cost_sha256
+from engine.local import LocalEngine, RunSpec
+from plant.grid import load_grid
+
+ROOT = Path(__file__).resolve().parents[1]
+DVF = [sys.executable, "-m", "apps.cli"]  # the CLI as a subprocess, with this interpreter
+POLL_S = 0.05  # s between polls of a condition (reading events.jsonl is not free on 2 cores)
+
+# ---- grids -------------------------------------------------------------------------------------
+
+CHAIN3 = """
+name = "chain3"
+[[providers]]
+id = "P"
+volt = 100.0
+[[distributors]]
+id = "D0"
+[[distributors]]
+id = "D1"
+[[cities]]
+id = "C"
+v_des_volt = 80.0
+r_load_ohm = 20.0
+[[lines]]
+id = 0
+a = "P"
+b = "D0"
+[[lines]]
+id = 1
+a = "D0"
+b = "D1"
+[[lines]]
+id = 2
+a = "D1"
+b = "C"
+"""
+
+
+def write_grid(tmp_path: Path, body: str, name: str = "g") -> Path:
+    """Write a grid file `<name>.toml` (body dedented) into tmp_path; returns its path."""
+    p = tmp_path / f"{name}.toml"
+    p.write_text(textwrap.dedent(body))
+    return p
+
+
+# ---- the engine as the reference -----------------------------------------------------------------
+
+
+def steps_cfg(learn: int, evals: int) -> ExperimentConfig:
+    """The default experiment with these learning and evaluation steps."""
+    return ExperimentConfig(protocol=ProtocolConfig(learn_steps=learn, eval_steps=evals))
+
+
+def engine_run(grid: str, algorithm: str, cfg: ExperimentConfig, trial: int = 0):
+    """One run on the in-process engine: (its cost series, the engine)."""
+    e = LocalEngine(load_grid(grid), cfg, [RunSpec(algorithm, trial)])
+    return e.run()[0], e
+
+
+def engine_sha256(grid: str, algorithm: str, cfg: ExperimentConfig, trial: int = 0) -> str:
+    """cost_sha256 of the engine's cost series of that run: what a distributed run must reproduce."""
+    return cost_sha256(engine_run(grid, algorithm, cfg, trial)[0])
+
+
+# ---- a run's files ---------------------------------------------------------------------------------
+
+
+def read_events(out: Path) -> list[dict]:
+    """The events of out/events.jsonl so far; a last line still being written is left for the next read."""
+    p = out / "events.jsonl"
+    if not p.exists():
+        return []
+    text = p.read_text()
+    lines = text.split("\n")
+    return [json.loads(x) for x in (lines if text.endswith("\n") else lines[:-1]) if x.strip()]
+
+
+def last_tick(out: Path) -> int:
+    """The highest tick with a cost event so far (-1 before the first)."""
+    ticks = [e["tick"] for e in read_events(out) if e["event"] == "cost"]
+    return max(ticks) if ticks else -1
+
+
+def read_summary(out: Path) -> dict:
+    """out/summary.json."""
+    return json.loads((out / "summary.json").read_text())
+
+
+def read_pids(out: Path) -> list[dict]:
+    """out/pids.json: one row (role, id, pid, argv) per process `dvf up` started."""
+    return json.loads((out / "pids.json").read_text())
+
+
+def pid_of(out: Path, ident: str) -> dict:
+    """The pids.json row of the process with this id."""
+    return next(r for r in read_pids(out) if r["id"] == ident)
+
+
+def flag_value(argv: list[str], flag: str) -> str:
+    """The value after `flag` in a command line."""
+    return argv[argv.index(flag) + 1]
+
+
+def cost_series_from_events(out: Path, total: int) -> np.ndarray:
+    """(total,) cost of each tick as events.jsonl logged it last (NaN where no cost was logged)."""
+    series = np.full(total, np.nan)
+    for e in read_events(out):
+        if e["event"] == "cost" and 0 <= e["tick"] < total:
+            series[e["tick"]] = np.nan if e["cost"] is None else e["cost"]
+    return series
+
+
+def assert_every_tick_has_its_cost(out: Path, summary: dict) -> None:
+    """Every tick of the run has a finite logged cost, and the summary is of exactly that series."""
+    run = summary["runs"][0]
+    total = run["learn_steps"] + run["eval_steps"]
+    series = cost_series_from_events(out, total)
+    bad = np.flatnonzero(~np.isfinite(series))
+    assert bad.size == 0, f"{bad.size} of {total} ticks have no finite cost, the first at {bad[:5].tolist()}"
+    assert run["cost_series_sha256"] == cost_sha256(series), "summary.json's cost series is not the logged one"
+    for phase, steps in (("learn", run["learn_steps"]), ("eval", run["eval_steps"])):
+        avg = run[f"{phase}_avg_cost"]
+        if steps:
+            assert isinstance(avg, float) and math.isfinite(avg), (phase, avg)
+        else:
+            assert avg is None, (phase, avg)
+
+
+# ---- waiting ----------------------------------------------------------------------------------------
+
+
+def wait_until(cond, timeout: float, poll: float = POLL_S) -> bool:
+    """Poll cond() until it is true (True) or timeout seconds pass (False)."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(poll)
+    return True
+
+
+def wait_port(endpoint: str, timeout: float = 20.0) -> None:
+    """Until a bare TCP connect to `proto/host:port` succeeds; fails the test after timeout."""
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+
+    def connects() -> bool:
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.5):
+                return True
+        except OSError:
+            return False
+
+    if not wait_until(connects, timeout):
+        raise AssertionError(f"nothing listens on {endpoint}")
+
+
+# ---- processes --------------------------------------------------------------------------------------
+
+
+def alive(pid: int) -> bool:
+    """Whether process pid runs (a zombie does not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie still answers kill(0); read its state
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def start_up(out: Path, *args: str) -> subprocess.Popen:
+    """`dvf up ARGS --out OUT` in its own process group (stop it with stop_group), output discarded."""
+    return subprocess.Popen([*DVF, "up", *args, "--out", str(out)], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+
+
+def stop_group(p: subprocess.Popen, sig: int = signal.SIGKILL, timeout: float = 30.0) -> None:
+    """Send sig to p's process group (what is left of it), wait for p, SIGKILL the group after timeout."""
+    for s in (sig, signal.SIGKILL):
+        try:
+            os.killpg(p.pid, s)
+        except ProcessLookupError:
+            pass  # the whole group is gone already
+        try:
+            p.wait(timeout=timeout)
+            return
+        except subprocess.TimeoutExpired:
+            timeout = 10.0
+
+
+def stop_all(procs: list[subprocess.Popen]) -> None:
+    """SIGTERM whatever still runs (a clean zenoh close), then SIGKILL what ignores it."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=10)
+
+
+# ---- a grid through a router --------------------------------------------------------------------------
+
+
+def run_grid_through_router(tmp_path: Path, cfg: Path, ep: str, run_id: str) -> None:
+    """Grid B (dvf, 600 + 200 ticks) through `dvf router` with cfg/router.json5, every process a
+    client with its own cfg/<user>.json5; asserts the engine's exact cost series."""
+    run = ["--grid", "B", "--algorithm", "dvf", "--learn-steps", "600", "--eval-steps", "200", "--run-id", run_id]
+    procs = [subprocess.Popen([*DVF, "router", "--zenoh-config", str(cfg / "router.json5")], cwd=ROOT,
+                              stdout=subprocess.DEVNULL)]
+    try:
+        wait_port(ep)  # a bare TCP connect (a TLS router only logs the failed handshake)
+
+        def as_client(user: str) -> list[str]:
+            return ["--mode", "client", "--zenoh-config", str(cfg / f"{user}.json5")]
+
+        procs.append(subprocess.Popen([*DVF, "orchestrator", *run, *as_client("orchestrator"), "--out",
+                                       str(tmp_path / "out"), "--quiet"], cwd=ROOT))
+        procs.append(subprocess.Popen([*DVF, "plant", *run, *as_client("plant")], cwd=ROOT))
+        for d in ("D0", "D1", "D2", "D3"):
+            procs.append(subprocess.Popen([*DVF, "node", "--id", d, *run, *as_client(d)], cwd=ROOT))
+        assert procs[1].wait(timeout=200) == 0
+    finally:
+        stop_all(procs)
+    summary = read_summary(tmp_path / "out")
+    assert summary["runs"][0]["cost_series_sha256"] == engine_sha256("B", "dvf", steps_cfg(600, 200))
