@@ -177,22 +177,23 @@ def cmd_table(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_batch(p: argparse.ArgumentParser, out: str) -> None:
+    """The flags of an in-process batch of runs: protocol, --algorithms, --out, --workers, --quiet."""
+    p.add_argument("--algorithms", help="comma list of global,local,dreward,dvf (default all)")
+    flags.add_protocol(p)
+    p.add_argument("--out", default=out, help=f"output directory (default {out})")
+    p.add_argument("--workers", type=int, help="worker processes (default: one per core)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add `dvf experiment` and `dvf table`."""
     p = sub.add_parser("experiment", help="algorithms x trials on one grid, in process")
     p.add_argument("--grid", required=True, help=flags.GRID_HELP)
-    p.add_argument("--algorithms", help="comma list of global,local,dreward,dvf (default all)")
-    flags.add_protocol(p)
-    p.add_argument("--out", default="runs/experiment", help="output directory (default runs/experiment)")
-    p.add_argument("--workers", type=int, help="worker processes (default: one per core)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_batch(p, "runs/experiment")
     p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("table", help="the paper's Table 1 on all grids, with plots")
     p.add_argument("--grids", help="comma list of grids (default A,B,C,D)")
-    p.add_argument("--algorithms", help="comma list of global,local,dreward,dvf (default all)")
-    flags.add_protocol(p)
-    p.add_argument("--out", default="runs/table", help="output directory (default runs/table)")
-    p.add_argument("--workers", type=int, help="worker processes (default: one per core)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_batch(p, "runs/table")
     p.set_defaults(func=cmd_table)

@@ -14,11 +14,11 @@ import socket
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
 
+from dvf import service
 from dvf.config import ExperimentConfig, ProtocolConfig
 from dvf.results import cost_sha256
 from engine.local import LocalEngine, RunSpec
@@ -153,12 +153,7 @@ def assert_every_tick_has_its_cost(out: Path, summary: dict) -> None:
 
 def wait_until(cond, timeout: float, poll: float = POLL_S) -> bool:
     """Poll cond() until it is true (True) or timeout seconds pass (False)."""
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(poll)
-    return True
+    return service.wait_until(cond, timeout, poll)
 
 
 def wait_port(endpoint: str, timeout: float = 20.0) -> None:
