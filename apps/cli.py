@@ -3,34 +3,39 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 
-from apps import acl, compose, demo, grids, launcher, report, roles, router, watch
 from dvf.errors import EXIT_USAGE, DvfError
+from dvf.signals import Stop
 
-COMMANDS = (report, grids, launcher, demo, roles, router, compose, watch, acl)  # in the order `dvf --help` lists
+# The modules of apps/ with a register(sub), in the order `dvf --help` lists them.
+COMMANDS = ("report", "grids", "launcher", "demo", "roles", "router", "compose", "watch", "acl")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argparse tree of every command."""
+def build_parser(commands: tuple[str, ...] = COMMANDS) -> argparse.ArgumentParser:
+    """The argparse tree of these command modules (all by default)."""
     ap = argparse.ArgumentParser(prog="dvf", description="Distributed Value Functions (Schneider et al., 1999) "
                                  "on a simulated DC power grid, in process or over Zenoh.")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in COMMANDS:
-        module.register(sub)
+    for name in commands:
+        importlib.import_module(f"apps.{name}").register(sub)
     return ap
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of the `dvf` console script: a user's error is one line and exit code 2."""
-    ap = build_parser()
+def main(argv: list[str] | None = None, commands: tuple[str, ...] = COMMANDS) -> int:
+    """Entry point of the `dvf` console script: a user's error is one line and exit code 2.
+
+    A role process (`python -m node_agent`) loads only its own command module: a process per node starts faster.
+    """
+    ap = build_parser(commands)
     args = ap.parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except DvfError as e:
         print(f"dvf {args.command}: error: {e}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Stop):
         print(f"dvf {args.command}: interrupted", file=sys.stderr)
         return 130
 

@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from apps import flags
 from dvf.errors import UsageError
 from plant.grid import load_grid
 
@@ -44,7 +45,8 @@ def _dvf_router_command() -> list[str]:
 
 
 def compose_yaml(grid: str, algorithm: str = "dvf", learn_steps: int = 60000, eval_steps: int = 60000,
-                 base: str = "python:3.11-slim", router: str = "zenohd", checkpoint_every: int = 1000) -> str:
+                 base: str = "python:3.11-slim", router: str = "zenohd",
+                 checkpoint_every: int = flags.CHECKPOINT_EVERY) -> str:
     """The compose file as text (hand-written YAML: no extra dependency, stable output).
 
     router "zenohd" runs the official image with configs/zenoh/router.json5; "dvf" runs `dvf router`.
@@ -131,8 +133,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="router service: the official eclipse/zenoh image (default) or `dvf router` from our image")
     p.add_argument("--router-override", dest="router_override", action="store_true",
                    help="write instead the override file that swaps zenohd for `dvf router`")
-    p.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=1000,
-                   help="ticks between checkpoints of every process (default 1000)")
+    p.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=flags.CHECKPOINT_EVERY,
+                   help=f"ticks between checkpoints of every process (default {flags.CHECKPOINT_EVERY})")
     p.add_argument("--algorithm", default="dvf", help="global, local, dreward or dvf (default dvf)")
     p.add_argument("--learn-steps", dest="learn_steps", type=int, default=60000, help="learning ticks (default 60000)")
     p.add_argument("--eval-steps", dest="eval_steps", type=int, default=60000, help="evaluation ticks (default 60000)")

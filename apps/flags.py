@@ -12,6 +12,8 @@ from dvf.transport import TransportConfig
 from plant.grid import load_grid
 
 GRID_HELP = "grid name (A, B, C, D) or path to a grid TOML"
+# Ticks between checkpoints: what a kill -9 may cost to replay; no measurable loss of ticks/s (README "Faults").
+CHECKPOINT_EVERY = 1000
 
 
 def add_protocol(p: argparse.ArgumentParser, trials: bool = True) -> None:
@@ -57,8 +59,9 @@ def add_run(p: argparse.ArgumentParser, grid_required: bool = True) -> None:
                    help="seconds the orchestrator waits for every process to be ready (default 60)")
     p.add_argument("--checkpoint-dir", dest="checkpoint_dir",
                    help="checkpoint directory; a node restores its table from it on start (dvf up: OUT/checkpoints)")
-    p.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=0,
-                   help="ticks between checkpoints; 0 = only when the process stops (default 0)")
+    p.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=CHECKPOINT_EVERY,
+                   help=f"ticks between checkpoints when there is a --checkpoint-dir (dvf up always has one); "
+                        f"0 = only when the process stops (default {CHECKPOINT_EVERY})")
 
 
 def run_config(args: argparse.Namespace) -> RunConfig:
@@ -93,7 +96,7 @@ def common_argv(args: argparse.Namespace) -> list[str]:
                       ("--eval-steps", args.eval_steps), ("--episode-steps", args.episode_steps),
                       ("--run-id", args.run_id), ("--tick-timeout", args.tick_timeout),
                       ("--start-timeout", args.start_timeout), ("--checkpoint-dir", args.checkpoint_dir),
-                      ("--checkpoint-every", args.checkpoint_every or None)):
+                      ("--checkpoint-every", args.checkpoint_every)):
         if val is not None:
             out += [flag, str(val)]
     for s in args.set or []:

@@ -13,11 +13,14 @@ import time
 from pathlib import Path
 
 from apps import flags
-from dvf.errors import UsageError
+from dvf.errors import RunError, UsageError
+from dvf.signals import Stop, install_signal_handlers
 from dvf.transport import free_tcp_endpoint
 from plant.grid import load_grid
 
-STOP_GRACE_S = 10.0
+STOP_GRACE_S = 10.0  # s the processes get to end by themselves (saving their checkpoints) before SIGKILL
+STOP_SIGNALS = {signal.SIGTERM, signal.SIGINT}
+POLL_S = 0.1  # s between looks at the children
 
 
 def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str) -> list[dict]:
@@ -35,7 +38,8 @@ def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str) ->
 def up(grid: str, common: list[str], out_dir: Path, endpoint: str | None = None) -> int:
     """Run every process of one run until the orchestrator ends; returns its exit code."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "events.jsonl").unlink(missing_ok=True)
+    for stale in ("events.jsonl", "summary.json"):  # an earlier run's files in the same directory
+        (out_dir / stale).unlink(missing_ok=True)
     return _launch(process_table(grid, common, out_dir, endpoint or free_tcp_endpoint()), out_dir)
 
 
@@ -43,56 +47,109 @@ def resume(out_dir: Path) -> int:
     """Start a stopped run again from DIR/pids.json; every process restores from its checkpoint."""
     try:
         rows = json.loads((out_dir / "pids.json").read_text())
-        assert isinstance(rows, list) and all({"role", "id", "argv"} <= set(r) for r in rows)
-    except (OSError, ValueError, AssertionError):
+        ok = isinstance(rows, list) and bool(rows) and all(
+            isinstance(r, dict) and {"role", "id", "argv"} <= set(r) and isinstance(r["argv"], list)
+            and r["argv"] and all(isinstance(a, str) for a in r["argv"]) for r in rows)
+    except (OSError, ValueError):
+        ok = False
+    if not ok:
         raise UsageError(f"{out_dir / 'pids.json'}: missing or not a pids.json written by dvf up; "
-                         f"give the --out directory of an earlier run") from None
+                         f"give the --out directory of an earlier run")
+    if rows[0]["role"] != "orchestrator":
+        raise UsageError(f"{out_dir / 'pids.json'}: its first row must be the orchestrator, as dvf up writes it")
     return _launch([{k: r[k] for k in ("role", "id", "argv")} for r in rows], out_dir)
 
 
-def _launch(rows: list[dict], out_dir: Path) -> int:
-    logs = out_dir / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
+def _spawn(rows: list[dict], logs: Path, procs: list[subprocess.Popen], files: list) -> None:
+    """Start every row's process (the orchestrator on this terminal, the others into logs/)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    procs: list[subprocess.Popen] = []
-    files = []
-    try:
-        for row in rows:
-            if row["role"] == "orchestrator":
-                p = subprocess.Popen(row["argv"], env=env, stdout=sys.stdout, stderr=sys.stderr)
-            else:
-                f = (logs / f"{row['role']}-{row['id']}.log").open("a")
-                files.append(f)
-                p = subprocess.Popen(row["argv"], env=env, stdout=f, stderr=subprocess.STDOUT)
+    for row in rows:
+        # No stop may land between a child's start and its entry in procs (it would be orphaned).
+        signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        try:
+            out = sys.stdout
+            if row["role"] != "orchestrator":
+                out = (logs / f"{row['role']}-{row['id']}.log").open("a")
+                files.append(out)
+            # The child would inherit the blocked mask: it unblocks before it runs (dvf up has no other threads).
+            p = subprocess.Popen(row["argv"], env=env, stdout=out, stderr=sys.stderr if out is sys.stdout else out,
+                                 preexec_fn=_unblock_stop_signals)  # noqa: PLW1509
             row["pid"] = p.pid
             procs.append(p)
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+
+
+def _unblock_stop_signals() -> None:
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+
+
+def _launch(rows: list[dict], out_dir: Path) -> int:
+    """Start the run's processes and watch them until the orchestrator ends, a child fails or a stop comes."""
+    logs = out_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    procs: list[subprocess.Popen] = []
+    files: list = []
+    install_signal_handlers()  # SIGTERM, like Ctrl-C, stops every child before dvf up ends
+    try:
+        _spawn(rows, logs, procs, files)
         (out_dir / "pids.json").write_text(json.dumps(rows, indent=1))
-        rc = procs[0].wait()
-        if rc < 0 and procs[1].poll() is None:
-            # The orchestrator was killed, not finished: the run goes on without it until someone
-            # starts it again (its argv is in pids.json); the plant ends when the run does.
-            print(f"dvf up: the orchestrator was killed (signal {-rc}); the run goes on: restart it with "
-                  f"the argv in {out_dir / 'pids.json'}", file=sys.stderr)
-            rc = procs[1].wait()
-        _stop(procs[1:], grace=STOP_GRACE_S)
-        return rc
-    except KeyboardInterrupt:
-        _stop(procs, grace=STOP_GRACE_S)
+        return _supervise(rows, procs, logs)
+    except Stop:
+        _stop(procs, grace=STOP_GRACE_S, term_first=True)
         return 130
     finally:
+        _stop(procs, grace=STOP_GRACE_S, term_first=True)  # nothing outlives dvf up, however it ends
         for f in files:
             f.close()
 
 
-def _stop(procs: list[subprocess.Popen], grace: float) -> None:
-    """Let processes end by themselves, then SIGTERM (clean close), then SIGKILL."""
+def _supervise(rows: list[dict], procs: list[subprocess.Popen], logs: Path) -> int:
+    """Wait for the orchestrator's exit code; a child that fails ends the run at once, with its error line."""
+    orchestrator_killed = False
+    while True:
+        code = procs[0].poll()
+        if code is not None and code < 0 and not orchestrator_killed and procs[1].poll() is None:
+            # The orchestrator was killed, not finished: the run goes on without it until someone
+            # starts it again (its argv is in pids.json); the plant ends when the run does.
+            orchestrator_killed = True
+            print(f"dvf up: the orchestrator was killed (signal {-code}); the run goes on: restart it with "
+                  f"the argv in {logs.parent / 'pids.json'}", file=sys.stderr)
+        if code is not None and not orchestrator_killed:
+            _stop(procs[1:], grace=STOP_GRACE_S)
+            return code
+        if orchestrator_killed and procs[1].poll() is not None:
+            _stop(procs[2:], grace=STOP_GRACE_S)
+            return procs[1].returncode
+        for row, p in zip(rows[1:], procs[1:], strict=True):
+            if p.poll() is not None and p.returncode > 0:  # an error exit (a kill -9 is restarted by hand)
+                line = last_line(logs / f"{row['role']}-{row['id']}.log")
+                print(f"dvf up: {row['role']} {row['id']} failed (exit {p.returncode}): {line}", file=sys.stderr)
+                _stop(procs, grace=STOP_GRACE_S, term_first=True)
+                return 2
+        time.sleep(POLL_S)
+
+
+def last_line(path: Path) -> str:
+    """The last non-empty line of a log (what a failed process said last)."""
+    try:
+        with path.open("rb") as f:
+            f.seek(max(0, f.seek(0, os.SEEK_END) - 4096))
+            lines = [x for x in f.read().decode(errors="replace").splitlines() if x.strip()]
+    except OSError:
+        lines = []
+    return lines[-1].strip() if lines else f"(nothing in {path})"
+
+
+def _stop(procs: list[subprocess.Popen], grace: float, term_first: bool = False) -> None:
+    """Let processes end by themselves (or SIGTERM them at once), then SIGTERM (clean close), then SIGKILL."""
     deadline = time.monotonic() + grace
-    for sig in (None, signal.SIGTERM, signal.SIGKILL):
+    for sig in (signal.SIGTERM if term_first else None, signal.SIGTERM, signal.SIGKILL):
         for p in procs:
             if p.poll() is None and sig is not None:
                 p.send_signal(sig)
         while time.monotonic() < deadline and any(p.poll() is None for p in procs):
-            time.sleep(0.05)
+            time.sleep(POLL_S)
         if all(p.poll() is not None for p in procs):
             return
         deadline = time.monotonic() + 3.0
@@ -108,8 +165,12 @@ def cmd_up(args: argparse.Namespace) -> int:
     else:
         code = _up_new(args)
     if code == 0:
-        summary = json.loads((Path(args.out) / "summary.json").read_text())
-        run = summary["runs"][0]
+        path = Path(args.out) / "summary.json"
+        try:
+            run = (summary := json.loads(path.read_text()))["runs"][0]
+        except (OSError, ValueError, KeyError, IndexError, TypeError):
+            raise RunError(f"the run ended without a readable {path}; see {Path(args.out) / 'events.jsonl'} and "
+                           f"logs/, and continue it with dvf up --resume {args.out}") from None
         print(f"{run['grid']}/{run['algorithm']} trial {run['trial']}: eval avg cost {run['eval_avg_cost']}, "
               f"{summary.get('ticks_per_second')} ticks/s, cost_series_sha256 {run['cost_series_sha256'][:16]}...")
     return code

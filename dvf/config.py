@@ -73,8 +73,14 @@ def parse_overrides(items: list[str] | None) -> dict:
         path, val = it.split("=", 1)
         node = out
         keys = path.strip().split(".")
+        if not all(keys):
+            raise ConfigError(f"override {it!r}: name a field as section.field=value, e.g. learning.gamma=0.9")
         for k in keys[:-1]:
             node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {it!r}: {k!r} is set to a value elsewhere, so it cannot have fields")
+        if isinstance(node.get(keys[-1]), dict):
+            raise ConfigError(f"override {it!r}: {keys[-1]!r} is a section; set one of its fields")
         node[keys[-1]] = val.strip()
     return out
 
@@ -215,7 +221,7 @@ class RunConfig:
     tick_timeout_s: float = 5.0  # s a tick waits for a missing message before treating its sender as holding
     start_timeout_s: float = 60.0  # s the orchestrator waits for every process to be ready
     checkpoint_dir: str | None = None  # where processes keep their checkpoints (None: no checkpoints)
-    checkpoint_every: int = 0  # ticks between checkpoints (0: only when the process stops)
+    checkpoint_every: int = 0  # ticks between checkpoints (0: only when the process stops); the CLI's default is 1000
 
     @property
     def stall_s(self) -> float:

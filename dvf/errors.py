@@ -11,3 +11,7 @@ class DvfError(Exception):
 
 class UsageError(DvfError, ValueError):
     """A command-line flag or argument that cannot be used; the message names the flag and the fix."""
+
+
+class RunError(DvfError):
+    """A run that cannot go on (a peer gone for good, a mismatched process); the message names the cause and fix."""

@@ -9,7 +9,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 from dvf.config import ExperimentConfig
 
@@ -56,7 +55,7 @@ def summarize(records: list[RunRecord]) -> dict[str, dict[str, dict]]:
             c = np.array([x for x in cell.pop("costs") if x is not None], dtype=np.float64)
             cell["n"] = int(c.size)
             cell["mean"] = float(c.mean()) if c.size else None
-            half = float(stats.t.ppf(0.975, c.size - 1) * c.std(ddof=1) / np.sqrt(c.size)) if c.size > 1 else None
+            half = float(_t_975(c.size - 1) * c.std(ddof=1) / np.sqrt(c.size)) if c.size > 1 else None
             cell["ci95"] = half
     return out
 
@@ -102,3 +101,10 @@ def format_table(table: dict[str, dict[str, dict]], algorithms) -> str:
                 row += f"{c['mean']:.2f}{ci}".rjust(20)
         lines.append(row)
     return "\n".join(lines)
+
+
+def _t_975(dof: int) -> float:
+    """The 97.5 % quantile of Student's t: the half-width factor of a 95 % confidence interval."""
+    from scipy import stats  # on first use: scipy.stats costs a role process about 2 s of start-up on 2 cores
+
+    return float(stats.t.ppf(0.975, dof))

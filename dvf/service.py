@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import queue
 import resource
-import signal
 import time
 import uuid
 from collections import Counter
@@ -19,12 +18,16 @@ import zenoh
 from dvf import wire
 from dvf.checkpoint import RoleCheckpoint
 from dvf.config import RunConfig
-from dvf.errors import DvfError
+from dvf.errors import RunError
 from dvf.health import Heartbeat
 from dvf.membership import Change, Membership
+from dvf.signals import Stop, install_signal_handlers
 from dvf.transport import TransportConfig, has_links, open_session
 
 HELLO_EVERY_S = 0.5  # s between repeated hello / ready logs while a process waits to start
+# s an older live instance of this very process may take to vanish before this one refuses to run:
+# a restart after kill -9 can see its predecessor's token until the peers notice the closed link.
+DUPLICATE_GRACE_S = 5.0
 
 Handler = Callable[[wire.Msg, str], None]  # (message, key it came on)
 
@@ -39,27 +42,6 @@ class Item:
     delete: bool
 
 
-class Stop(BaseException):
-    """Raised in the main thread on SIGINT/SIGTERM so that sessions close cleanly.
-
-    A BaseException, like KeyboardInterrupt: no `except Exception` on the way (a decoder's, say) may swallow it.
-    """
-
-
-class RunError(DvfError):
-    """A run that cannot go on (a peer gone for good, a mismatched process); the message names the cause and fix."""
-
-
-def install_signal_handlers() -> None:
-    """SIGTERM and SIGINT raise Stop in the main thread (zenoh sessions then close via `with`)."""
-
-    def handler(signum, frame):  # noqa: ARG001
-        raise Stop(signal.Signals(signum).name)
-
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
-
-
 class Service:
     """A process's Zenoh edge: subscriptions feed one queue read by the main thread only.
 
@@ -71,7 +53,8 @@ class Service:
     def __init__(self, tc: TransportConfig, run: str, role: str, ident: str) -> None:
         self.keys = wire.Keys(run)
         self.role, self.ident = role, ident
-        self.instance = uuid.uuid4().hex[:12]
+        # Start time first, so that of two instances of one process the older sorts first.
+        self.instance = f"{time.time_ns():016x}{uuid.uuid4().hex[:8]}"
         self.tc = tc
         self.session: zenoh.Session | None = None
         self._q: queue.SimpleQueue[Item] = queue.SimpleQueue()
@@ -153,6 +136,11 @@ class Service:
             return None
         return m
 
+    def older_twins(self) -> list[str]:
+        """Live instances of this very process (same role and id) that started before this one."""
+        live = self.members.live.get(f"{self.role}/{self.ident}", set())
+        return sorted(i for i in live if i < self.instance)
+
     def route(self, key: str, kind: type[wire.Msg], sender: str | None, handler: Handler) -> None:
         """Subscribe to `key` and send its messages of `kind` from `sender` to handler(msg, key).
 
@@ -233,6 +221,7 @@ class Role:
         self.svc, self.rc, self.keys, self.ident = svc, rc, svc.keys, ident
         self.stopped = False  # set by a `stop` from the orchestrator (or by the role itself)
         self.ckpt = RoleCheckpoint(rc.checkpoint_dir, checkpoint_name, self.ROLE, ident, rc.digest)
+        self._twin_since: float | None = None
 
     def run(self) -> int:
         """start(), ticks(), stop(); returns stop()'s exit code (0 if the run never got going)."""
@@ -267,6 +256,22 @@ class Role:
             if self.stopped or left <= 0:
                 return False
             self.svc.pump(min(left, 0.5))
+        return True
+
+    def duplicate(self) -> bool:
+        """Whether an older instance of this process is live (this one must not take part yet).
+
+        RunError once one has stayed for DUPLICATE_GRACE_S: two instances would mix into one run.
+        """
+        twins = self.svc.older_twins()
+        if not twins:
+            self._twin_since = None
+            return False
+        now = time.monotonic()
+        self._twin_since = self._twin_since or now
+        if now - self._twin_since > DUPLICATE_GRACE_S:
+            raise RunError(f"{self.ROLE} {self.ident} already runs in run {self.keys.run} (instance {twins[0]}); "
+                           f"stop that process first, or start this one with another --run-id")
         return True
 
     def hello(self, tick: int, event: str) -> None:

@@ -4,4 +4,4 @@ import sys
 
 from apps.cli import main
 
-sys.exit(main(["node", *sys.argv[1:]]))
+sys.exit(main(["node", *sys.argv[1:]], commands=("roles",)))

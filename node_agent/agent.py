@@ -2,19 +2,37 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from dvf import rng
+from dvf.errors import DvfError
 from dvf.ticks import Timeline
 from node_agent import qlearning as ql
 
 DRAW_BLOCK = 256  # ticks of random draws computed at once
 
 
+class TableMemoryError(DvfError, MemoryError):
+    """Q tables that do not fit in this machine's memory; the message says how big and what to change."""
+
+
+def check_table_memory(entries: int, n_runs: int) -> None:
+    """TableMemoryError if n_runs tables of `entries` float32 each need more than this machine's memory."""
+    need = entries * n_runs * 4
+    have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if need > have:
+        raise TableMemoryError(f"the Q tables of {n_runs} run(s) need {need / 2**30:,.1f} GiB ({entries:,} entries "
+                               f"each), more than this machine's {have / 2**30:,.1f} GiB; run fewer trials at once "
+                               f"or use a grid with fewer lines per distributor (see `dvf grid`)")
+
+
 class TabularAgents:
     """Q tables of B runs x N nodes; the engine holds all nodes, a node process holds itself (1 x 1)."""
 
     def __init__(self, n_states, n_actions, node_ids, trials, timeline: Timeline) -> None:
+        check_table_memory(sum(int(s) * int(a) for s, a in zip(n_states, n_actions, strict=True)), len(trials))
         self.layout = ql.table_layout(n_states, n_actions)
         self.trials = np.asarray(trials, dtype=np.int64)
         self.node_ids = np.asarray(node_ids, dtype=np.int64)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import math
 import time
 
 import numpy as np
@@ -47,6 +48,10 @@ class Node(Role):
         self.need_r, self.need_v = needs_neighbours(rc.algorithm)
         self.n_states = int(g.n_states[i])
         self.outages = topology.for_grid(g, rc.experiment.outages)
+        # What the model allows a neighbour's message to say (docs/model.md section 4): |R_j| is at most
+        # the largest step cost, |V_j| at most that over (1 - gamma); 1 % slack for rounding.
+        self.max_reward = 1.01 * spaces.max_step_cost(g)
+        self.max_value = self.max_reward / (1.0 - rc.experiment.learning.gamma)
         self._linked_at: tuple[int | None, set[str]] = (None, set())
         self.member_from: dict[str, int] = {}  # neighbour -> first tick it takes part in
         self.obs: dict[int, wire.Obs] = {}
@@ -57,6 +62,7 @@ class Node(Role):
         self.updates = 0
         self.partial_ticks = 0
         self.replay = False  # set when a new plant instance appears mid-run
+        self.plant_instance: str | None = None  # the live plant instance this node follows
         self.s_prev: np.ndarray | None = None  # x_{t-1} and a_{t-1}: the transition the next update is of
         self.a_prev: np.ndarray | None = None
         self.restored_tick: int | None = None
@@ -88,10 +94,14 @@ class Node(Role):
         return True
 
     def _on_member(self, c: Change) -> None:
-        if c.role == "plant" and c.new_instance and self.t is not None:
-            # A restarted plant goes on from its checkpoint: follow it back to that tick.
-            self.replay = True
-            self.obs.clear()
+        plants = self.svc.members.live.get("plant/plant", set())
+        if c.role == "plant" and len(plants) == 1 and plants != {self.plant_instance}:
+            # The plant is a new instance alone (a restart, whichever of its join and its predecessor's
+            # leave came first; a duplicate beside it is not): follow it back to its checkpoint's tick.
+            if self.plant_instance is not None and self.t is not None:
+                self.replay = True
+                self.obs.clear()
+            self.plant_instance = next(iter(plants))
         if c.role == "node" and c.gone and c.ident in self.member_from:
             del self.member_from[c.ident]
             self.svc.log(self.t or 0, "neighbour-left", neighbour=c.ident)
@@ -104,6 +114,8 @@ class Node(Role):
         act_state = m.state if m.act_state is None else m.act_state
         if not (0 <= m.state < self.n_states and 0 <= act_state < self.n_states):
             self.svc.bad["bad-state"] += 1
+        elif m.reward is not None and abs(m.reward) > self.max_reward:
+            self.svc.bad["out-of-range"] += 1
         elif m.tick > self.timeline.total:
             self.svc.bad["future"] += 1
         elif self.t is not None and m.tick < self.t and not self.replay:
@@ -113,21 +125,32 @@ class Node(Role):
             self.obs[m.tick] = m
 
     def _on_reward(self, m: wire.GlobalReward, key: str) -> None:
-        if self._in_window(m.tick):
+        if abs(m.reward) > self.max_reward:
+            self.svc.bad["out-of-range"] += 1
+        elif self._in_window(m.tick):
             self.grw[m.tick] = m.reward
 
     def _on_neighbour(self, m: wire.Neighbour, key: str) -> None:
         if m.sender not in self.neighbours:
             self.svc.bad["unknown-sender"] += 1
             return
-        if m.sender not in self.member_from and self.svc.members.alive(f"node/{m.sender}"):
-            self.member_from[m.sender] = m.tick
-            if self.t is not None and m.tick > 0:
-                self.svc.log(self.t, "neighbour-joined", neighbour=m.sender, first_tick=m.tick)
+        if abs(m.value) > self.max_value or (m.reward is not None and abs(m.reward) > self.max_reward):
+            self.svc.bad["out-of-range"] += 1  # no such value or reward in this model; it would poison the table
+            return
+        if m.tick > self.timeline.total:
+            self.svc.bad["future"] += 1
+            return
         if self.t is not None and m.tick < self.t and not 0 < m.tick <= self.timeline.protocol.learn_steps:
             return  # late, but no update ever needed it (tick 0, evaluation)
-        if self._in_window(m.tick):
-            self.nb.setdefault(m.tick, {})[m.sender] = m
+        if not self._in_window(m.tick):
+            return
+        # Joining is decided only by a message within the window (before the start, presence decides):
+        # a forged far-future tick must not change whom this node waits for.
+        if self.t is not None and m.sender not in self.member_from and self.svc.members.alive(f"node/{m.sender}"):
+            self.member_from[m.sender] = m.tick
+            if m.tick > 0:
+                self.svc.log(self.t, "neighbour-joined", neighbour=m.sender, first_tick=m.tick)
+        self.nb.setdefault(m.tick, {})[m.sender] = m
 
     # ---- who takes part --------------------------------------------------------------------------
     def _linked(self, tick: int) -> set[str]:
@@ -166,7 +189,7 @@ class Node(Role):
         # Neighbours present at the start take part from tick 0.
         for j in self.neighbours:
             if svc.members.alive(f"node/{j}"):
-                self.member_from.setdefault(j, 0)
+                self.member_from[j] = 0
         if not self._wait_or_give_up(lambda: bool(self.obs), "the first observation from the plant"):
             return False
         self.t = max(self.obs)  # a late joiner starts at the plant's newest tick
@@ -184,7 +207,7 @@ class Node(Role):
         needed = ["orchestrator/orchestrator", "plant/plant", *(f"node/{j}" for j in self.neighbours)]
         deadline, last, said_ready = time.monotonic() + self.rc.give_up_s, 0.0, False
         while not self.stopped:
-            if svc.members.all_alive(needed):
+            if svc.members.all_alive(needed) and not self.duplicate():
                 if not said_ready and self.restored_tick is not None:
                     svc.log(0, "restore", checkpoint_tick=self.restored_tick, updates=self.updates,
                             q_sha256=self.q_sha256())
@@ -240,6 +263,9 @@ class Node(Role):
             self.svc.put(keys.req(self.name), wire.Request(keys.run, t, self.name, lines=self.lines,
                                                            requests=tuple(int(x) for x in req)))
         v_next = float(v[0, 0])
+        if not math.isfinite(v_next):  # cannot happen with range-checked inputs; never let one spread
+            raise RunError(f"node {self.name}: its table holds a non-finite value at tick {t}; "
+                           f"delete its checkpoint and start it again")
         self.svc.put(keys.nb(self.name), wire.Neighbour(keys.run, t, self.name, value=v_next, reward=o.reward))
         return (s_next if s_reset is None else s_reset), a, v_next
 

@@ -4,4 +4,4 @@ import sys
 
 from apps.cli import main
 
-sys.exit(main(["orchestrator", *sys.argv[1:]]))
+sys.exit(main(["orchestrator", *sys.argv[1:]], commands=("roles",)))

@@ -13,7 +13,7 @@ from dvf import wire
 from dvf.config import RunConfig
 from dvf.membership import Change
 from dvf.results import record, write_summary
-from dvf.service import Role, RunError, Service, cpu_seconds, serve
+from dvf.service import DUPLICATE_GRACE_S, Role, RunError, Service, cpu_seconds, serve
 from dvf.ticks import Timeline
 from dvf.transport import TransportConfig
 from plant.grid import load_grid
@@ -59,6 +59,7 @@ class Orchestrator(Role):
         self.progress = progress
         self.ready: dict[str, str] = {}  # "role/id" -> instance
         self.byes: dict[str, dict] = {}
+        self.plant_bye_tick: int | None = None  # the tick the plant had reached when it said bye
         self.granted = 0
         self.costs = np.full(self.timeline.total, np.nan)
         self.taking_costs = False  # costs count from the start of the ticks to the stop
@@ -90,6 +91,8 @@ class Orchestrator(Role):
 
     def _on_member(self, c: Change) -> None:
         self.events.write("join" if c.joined else "leave", role=c.role, id=c.ident, instance=c.instance)
+        if c.joined and len(self.svc.members.live.get(c.who, ())) > 1:
+            self.events.write("duplicate", who=c.who, instances=sorted(self.svc.members.live[c.who]))
 
     def _on_log(self, m: wire.Log, key: str) -> None:
         who = "/".join(key.split("/")[-2:])
@@ -98,12 +101,20 @@ class Orchestrator(Role):
             return
         if m.event == "bye":
             self.byes[who] = m.data
+            if who == "plant/plant":  # the highest: a forged early bye cannot undo the real one
+                self.plant_bye_tick = max(m.tick, self.plant_bye_tick or 0)
         # A sender's data never overrides the record's own fields.
         self.events.write(m.event, who=who, tick=m.tick,
                           **{k: v for k, v in m.data.items() if k not in ("time", "event", "who", "tick")})
 
     def _on_ready(self, who: str, data: dict) -> None:
         digest = data.get("digest")
+        if digest != self.rc.digest and self.granted:
+            # A run that is going is not ended by someone else's process (or a forged message).
+            self.svc.bad["other-digest"] += 1
+            self.events.write("refused", who=who, reason="ready with another configuration's digest",
+                              digest=str(digest)[:64])
+            return
         if digest != self.rc.digest:
             raise OrchestratorError(
                 f"{who} runs a different configuration (digest {digest}, mine {self.rc.digest}); "
@@ -139,7 +150,10 @@ class Orchestrator(Role):
                           trial=self.rc.trial, seed=p.seed, learn_steps=p.learn_steps,
                           eval_steps=p.eval_steps, digest=self.rc.digest)
         restored = self._restore()
-        if not restored and not self.wait(lambda: self.need <= set(self.ready), self.rc.start_timeout_s):
+        if restored and not self.wait(lambda: not self.duplicate(), DUPLICATE_GRACE_S + 1.0):
+            return False
+        if not restored and not self.wait(lambda: not self.duplicate() and self.need <= set(self.ready),
+                                          self.rc.start_timeout_s):
             missing = sorted(self.need - set(self.ready))
             raise OrchestratorError(f"still waiting for {', '.join(missing)} after {self.rc.start_timeout_s:g} s; "
                                     f"start them with the same --run-id {keys.run} and --connect to this process")
@@ -183,8 +197,12 @@ class Orchestrator(Role):
             if self._advance(bar):
                 last_progress = time.monotonic()
                 continue
-            now = time.monotonic()
             plant_alive = svc.members.alive("plant/plant")
+            if self.plant_bye_tick is not None and self.plant_bye_tick < total and not plant_alive:
+                raise OrchestratorError(f"the plant stopped at tick {self.plant_bye_tick} of {total}, before the end: "
+                                        f"it got a stop that this orchestrator did not send (see events.jsonl); "
+                                        f"restrict who may publish on {self.keys.ctl} (dvf acl)")
+            now = time.monotonic()
             if now - max(last_progress, last_resend) > RESEND_AFTER_S and plant_alive:
                 last_resend = now
                 self._ctl("resend", self.done)

@@ -18,6 +18,9 @@ from dvf.errors import DvfError
 GRID_DIR = CONFIG_DIR / "grids"
 
 
+MAX_TABLE_ENTRIES = 1 << 40  # Q entries of one distributor (4 TiB of float32): far beyond memory, safe in int64
+
+
 class GridError(DvfError, ValueError):
     """A grid file that cannot describe a valid circuit; the message names the entry and the fix."""
 
@@ -177,8 +180,8 @@ class Grid:
 
     @property
     def table_entries(self) -> int:
-        """Q-table entries of all distributors together (one run)."""
-        return int(np.sum(self.n_states * self.n_actions))
+        """Q-table entries of all distributors together (one run), in Python ints (no overflow)."""
+        return sum(int(s) * int(a) for s, a in zip(self.n_states, self.n_actions, strict=True))
 
     def resistance_ohm(self, level: np.ndarray) -> np.ndarray:
         """Resistance of resistor levels, ohm."""
@@ -412,7 +415,7 @@ def grid_from_dict(doc: dict, source: str = "<memory>", sha256: str = "") -> Gri
     desc = doc.get("description", "")
     if not isinstance(name, str) or not isinstance(desc, str) or not name:
         raise GridError(f"{src}: 'name' and 'description' must be strings, the name not empty")
-    return Grid(
+    g = Grid(
         name=name,
         description=desc,
         physics=physics,
@@ -433,3 +436,19 @@ def grid_from_dict(doc: dict, source: str = "<memory>", sha256: str = "") -> Gri
         source=source,
         sha256=sha256,
     )
+    _check_table_sizes(src, g)
+    return g
+
+
+def _check_table_sizes(src: str, g: Grid) -> None:
+    """Refuse a distributor whose table could not even be counted in int64 (its states multiply per line)."""
+    states = [1] * g.n_dist
+    for owner, _li, kind, _other in g.view_table.tolist():
+        states[owner] *= kind
+    for i, (n_s, n_l) in enumerate(zip(states, np.bincount(g.view_table[:, 0], minlength=g.n_dist), strict=True)):
+        entries = n_s * 3 ** int(n_l)
+        if entries > MAX_TABLE_ENTRIES:
+            raise GridError(f"{src}: distributor {g.distributors[i]!r} has {n_l} lines: {n_s:.3g} states x "
+                            f"{3 ** int(n_l)} actions = {entries:.3g} table entries, more than "
+                            f"{MAX_TABLE_ENTRIES:.3g}; "
+                            f"give it fewer lines (split it into several distributors)")

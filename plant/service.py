@@ -197,10 +197,10 @@ class Plant(Role):
             svc.publisher(keys.obs(name))
         svc.announce()
         deadline, last_hello = time.monotonic() + self.rc.give_up_s, 0.0
-        while not (self.started and svc.members.all_alive(f"node/{n}" for n in self.expected)):
+        while self.duplicate() or not (self.started and svc.members.all_alive(f"node/{n}" for n in self.expected)):
             if self.stopped or time.monotonic() > deadline:
                 return False
-            if time.monotonic() - last_hello > HELLO_EVERY_S:
+            if time.monotonic() - last_hello > HELLO_EVERY_S and not self.duplicate():
                 self.hello(0, "ready")
                 last_hello = time.monotonic()
             svc.pump(0.05)
@@ -267,7 +267,7 @@ class Plant(Role):
         dt_us = dt_us if dt_us.size else np.zeros(1)
         tick_us = {"p50": round(float(np.median(dt_us)), 1), "p99": round(float(np.percentile(dt_us, 99)), 1),
                    "mean": round(float(dt_us.mean()), 1)}
-        self.svc.log(self.timeline.total, "bye", bad=dict(self.svc.bad), cpu_s=cpu_seconds(),
+        self.svc.log(max(self.t, 0), "bye", bad=dict(self.svc.bad), cpu_s=cpu_seconds(),
                      main_thread_cpu_s=thread_cpu_seconds(), tick_us=tick_us)
         return 0
 

@@ -154,6 +154,11 @@ def local_rewards(grid: Grid, v_bus: np.ndarray) -> np.ndarray:
     return out
 
 
+def max_step_cost(grid: Grid) -> float:
+    """The largest cost a tick can have, V: every city at 0 V (so |R_i| and |R| never exceed it)."""
+    return float(np.sum(grid.city_v_des_volt))
+
+
 def step_cost(r: np.ndarray) -> np.ndarray:
     """(B,) step cost -sum_i R_i, summed in ascending node order."""
     cost = np.zeros(r.shape[0])

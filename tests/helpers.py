@@ -14,13 +14,17 @@ import socket
 import subprocess
 import sys
 import textwrap
+import threading
+import time
 from pathlib import Path
 
+import msgpack
 import numpy as np
 
-from dvf import service
+from dvf import service, wire
 from dvf.config import ExperimentConfig, ProtocolConfig
 from dvf.results import cost_sha256
+from dvf.transport import TransportConfig
 from engine.local import LocalEngine, RunSpec
 from plant.grid import load_grid
 
@@ -245,3 +249,61 @@ def run_grid_through_router(tmp_path: Path, cfg: Path, ep: str, run_id: str) -> 
         stop_all(procs)
     summary = read_summary(tmp_path / "out")
     assert summary["runs"][0]["cost_series_sha256"] == engine_sha256("B", "dvf", steps_cfg(600, 200))
+
+
+# ---- garbage and forgeries ------------------------------------------------------------------------------
+
+
+def nested(depth: int) -> dict:
+    d: dict = {}
+    for _ in range(depth):
+        d = {"a": d}
+    return d
+
+
+def forgeries(run: str) -> list[tuple[str, bytes]]:
+    """(key, payload) of everything the contract refuses, on every key of the run (finding 12)."""
+    keys = wire.Keys(run)
+
+    def pack(doc) -> bytes:
+        return msgpack.packb(doc, use_bin_type=True)
+
+    nb = {"v": 1, "k": "nb", "run": run, "tick": 5, "from": "D1", "value": -3.0, "reward": -1.0}
+    obs = {"v": 1, "k": "obs", "run": run, "tick": 5, "from": "plant", "state": 1, "act_state": None,
+           "reward": 0.0, "final": False, "v_own_volt": 1.0, "lines": [[0, 1.0, 0]]}
+    req = {"v": 1, "k": "req", "run": run, "tick": 5, "from": "D0", "lines": [0], "requests": [1]}
+    log = {"v": 1, "k": "log", "run": run, "tick": 0, "from": "D3", "event": "ready", "data": {}}
+    rnd = np.random.default_rng(3)
+    payloads = [
+        rnd.bytes(64), b"\x00\xff garbage", pack([1, 2, 3]), pack({"v": 99, "k": "nb"}),
+        pack({**nb, "v": 1.0}), pack({**nb, "v": True}), pack({**nb, "value": "x"}), pack({**nb, "tick": -5}),
+        pack({**nb, "tick": 10**9}), pack({**nb, "tick": 2**63}), pack({**nb, "value": math.nan}),
+        pack({**nb, "value": math.inf}), pack({**nb, "value": 1e300}), pack({**nb, "reward": -1e300}),
+        pack({**nb, "from": "D2"}), pack({**nb, "run": "another-run"}), pack({**obs, "tick": 10**9}),
+        pack({**obs, "lines": [[0, math.nan, 0]]}), pack({**obs, "state": 10**12}), pack({**req, "requests": [7]}),
+        pack({**req, "from": "D1"}), pack({**req, "tick": 10**9}), pack({**log, "data": {"b": b"x"}}),
+        pack({**log, "data": nested(1000)}), pack({**log, "data": {"digest": "0" * 16, "instance": "x"}}),
+        pack({**log, "event": "bye", "from": "plant", "data": {}}),
+    ]
+    targets = [keys.obs("D1"), keys.nb("D1"), keys.nb("D2"), keys.req("D0"), keys.req("D1"), keys.ctl, keys.cost,
+               keys.reward, keys.log("node", "D3"), keys.log("plant", "plant")]
+    too_big = b"\x00" * (1 << 20 | 1)
+    # Every payload on every key, and the 1 MiB one once per round on a key of its own.
+    return [(key, data) for key in targets for data in payloads] + [(keys.nb("D1"), too_big), (keys.obs("D0"), too_big)]
+
+
+def publish_forgeries(endpoint: str, run: str, stop: threading.Event, sent: list, per_s: float = 2000) -> None:
+    """Publish every forgery on every key, round after round, about per_s messages a second, until told to stop.
+
+    A flood, not a denial of service of two cores: the rate is bounded so the grid can still tick.
+    """
+    todo = forgeries(run)
+    with service.Service(TransportConfig(connect=(endpoint,)), run, "flooder", "flooder") as svc:
+        while not stop.is_set():
+            for key, data in todo:
+                svc.publisher(key).put(data)
+                sent[0] += 1
+                if sent[0] % 10 == 0:
+                    time.sleep(10 / per_s)
+                if stop.is_set():
+                    return

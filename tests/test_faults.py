@@ -1,4 +1,4 @@
-"""Faults: nodes killed and rejoined, checkpoints restored, a flood of bad messages changing nothing."""
+"""Faults: nodes killed and rejoined, checkpoints restored, restarts under a flood of bad messages."""
 
 from __future__ import annotations
 
@@ -11,26 +11,22 @@ import threading
 import time
 from pathlib import Path
 
-import msgpack
 import pytest
 
-from dvf import checkpoint, wire
-from dvf.service import Service
-from dvf.transport import TransportConfig
+from dvf import checkpoint
 from tests.helpers import (
     DVF,
     ROOT,
     alive,
     assert_every_tick_has_its_cost,
-    engine_sha256,
     flag_value,
     last_tick,
     pid_of,
+    publish_forgeries,
     read_events,
     read_pids,
     read_summary,
     start_up,
-    steps_cfg,
     stop_group,
     wait_until,
 )
@@ -137,63 +133,7 @@ def test_corrupt_checkpoint_is_refused_and_kept(tmp_path):
     assert ckpt.read_bytes() == b"not a checkpoint at all"
 
 
-def flood(endpoint: str, run: str, stop: threading.Event, sent: list) -> None:
-    """Publish malformed and misdirected messages on every key of a run until told to stop."""
-    keys = wire.Keys(run)
-    good_nb = wire.encode(wire.Neighbour(run, 5, "D1", value=-3.0, reward=-1.0))
-    bad = [
-        b"\x00\xff garbage",
-        msgpack.packb({"v": 99, "k": "nb"}),
-        msgpack.packb([1, 2, 3]),
-        msgpack.packb({"v": 1, "k": "nb", "run": run, "tick": 3, "from": "D1"}),  # fields missing
-        msgpack.packb({"v": 1, "k": "req", "run": run, "tick": "x", "from": "D0", "lines": [0], "requests": [1]}),
-        wire.encode(wire.Neighbour("another-run", 5, "D1", value=-1.0, reward=None)),
-        good_nb.replace(b"D1", b"D7"),  # an unknown sender
-        wire.encode(wire.Request(run, 2, "D0", lines=(0, 1, 2), requests=(1, 1, 1))),  # stale by then
-        wire.encode(wire.Request(run, 10**9, "D0", lines=(0, 1, 2), requests=(1, 1, 1))),  # far future
-        wire.encode(wire.Obs(run, 10**9, "plant", state=1, act_state=None, reward=0.0, final=False, v_own_volt=1.0,
-                             lines=())),
-    ]
-    targets = [keys.obs("D1"), keys.nb("D1"), keys.nb("D2"), keys.req("D0"), keys.req("D1"), keys.ctl, keys.cost,
-               keys.reward, keys.log("node", "D3")]
-    with Service(TransportConfig(connect=(endpoint,)), run, "flooder", "flooder") as svc:
-        k = 0
-        while not stop.is_set():
-            key = targets[k % len(targets)]
-            svc.publisher(key).put(bad[k % len(bad)])
-            # D2 posing on D1's keys: right key, wrong sender
-            svc.publisher(keys.nb("D1")).put(wire.encode(wire.Neighbour(run, 5, "D2", value=0.0, reward=0.0)))
-            k += 1
-            sent[0] = k
-            time.sleep(0.002)
-
-
-@pytest.mark.timeout(240)
-def test_a_flood_of_bad_messages_changes_nothing(tmp_path):
-    up = start_up(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "3000", "--eval-steps", "500")
-    stop, sent = threading.Event(), [0]
-    th = None
-    try:
-        assert wait_until(lambda: (tmp_path / "pids.json").exists() and last_tick(tmp_path) >= 0, 60)
-        orch = pid_of(tmp_path, "orchestrator")
-        endpoint, run = flag_value(orch["argv"], "--listen"), flag_value(orch["argv"], "--run-id")
-        th = threading.Thread(target=flood, args=(endpoint, run, stop, sent), daemon=True)
-        th.start()
-        assert up.wait(timeout=200) == 0
-    finally:
-        stop.set()
-        if th is not None:
-            th.join(timeout=10)
-        if up.poll() is None:
-            stop_group(up)
-    summary = read_summary(tmp_path)
-    assert summary["runs"][0]["cost_series_sha256"] == engine_sha256("B", "dvf", steps_cfg(3000, 500))
-    assert sent[0] > 50
-    dropped = sum(sum(v.values()) for v in summary["bad_messages"].values())
-    assert dropped > 50, summary["bad_messages"]
-
-
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_chaos_random_kills_restarts_and_bursts_of_bad_messages(tmp_path):
     rnd = random.Random(7)
     stop, sent = threading.Event(), [0]
@@ -205,7 +145,7 @@ def test_chaos_random_kills_restarts_and_bursts_of_bad_messages(tmp_path):
             assert wait_until(lambda: last_tick(tmp_path) > 300, 90), "run did not get going"
             orch = pid_of(tmp_path, "orchestrator")
             endpoint, run_id = flag_value(orch["argv"], "--listen"), flag_value(orch["argv"], "--run-id")
-            th = threading.Thread(target=flood, args=(endpoint, run_id, stop, sent), daemon=True)
+            th = threading.Thread(target=publish_forgeries, args=(endpoint, run_id, stop, sent, 500), daemon=True)
             th.start()
             current = {r["id"]: r for r in read_pids(tmp_path) if r["role"] == "node"}
             for victim in rnd.sample(sorted(current), 3):
@@ -219,7 +159,7 @@ def test_chaos_random_kills_restarts_and_bursts_of_bad_messages(tmp_path):
                 current[victim] = {**row, "pid": run.restart(row).pid}
                 faults.append((victim, sha))
                 assert wait_until(lambda v=victim, n=earlier: len(logged(tmp_path, "restore", who=f"node/{v}")) > n, 30)
-            assert run.up.wait(timeout=200) == 0
+            assert run.up.wait(timeout=420) == 0  # 9000 ticks of grid D under faults: 130 s here
         finally:
             stop.set()
             if th is not None:

@@ -1,0 +1,434 @@
+"""Every stop stops, nothing waits forever, one bad message harms nothing: one test per finding of the
+reliability review, each failing on the code before the fix (the finding's number is in the test's docstring)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from apps import cli, flags, launcher
+from dvf import wire
+from dvf.config import ConfigError, ExperimentConfig, ProtocolConfig, RunConfig, parse_overrides
+from dvf.errors import RunError, UsageError
+from dvf.service import Role, Service
+from dvf.signals import Stop, install_signal_handlers
+from dvf.transport import TransportConfig
+from node_agent.agent import TableMemoryError, check_table_memory
+from node_agent.service import Node
+from orchestrator.service import Orchestrator, OrchestratorError
+from plant import spaces
+from plant.grid import GridError, grid_from_dict, load_grid
+from tests.helpers import (
+    CHAIN3,
+    DVF,
+    ROOT,
+    alive,
+    engine_sha256,
+    flag_value,
+    last_tick,
+    nested,
+    pid_of,
+    publish_forgeries,
+    read_pids,
+    read_summary,
+    start_up,
+    steps_cfg,
+    stop_group,
+    wait_until,
+)
+
+RUN = "B-dvf-s0-t0"
+
+
+def run_config(**opts) -> RunConfig:
+    """Grid B, dvf, a short run."""
+    cfg = ExperimentConfig(protocol=ProtocolConfig(learn_steps=100, eval_steps=20))
+    return RunConfig.of(load_grid("B"), "dvf", 0, cfg, **opts)
+
+
+def offline(role: str, ident: str, rc: RunConfig) -> Service:
+    """A service that is never entered (no session): its handlers are driven by hand."""
+    return Service(TransportConfig(), rc.run_id, role, ident)
+
+
+# ---- 1: a stop is never swallowed -----------------------------------------------------------------
+
+
+def test_a_stop_during_decoding_is_not_counted_as_a_bad_message(monkeypatch):
+    """Finding 1: Stop raised inside msgpack (a signal landing mid-decode) reaches the main loop."""
+
+    def interrupted(*a, **k):
+        raise Stop("SIGTERM")
+
+    monkeypatch.setattr(wire.msgpack, "unpackb", interrupted)
+    with pytest.raises(Stop):
+        wire.decode(b"\x93\x01\x02\x03")
+
+
+def test_a_second_signal_does_not_cut_the_clean_up_short():
+    """Finding 1: the first SIGTERM raises Stop; one during the clean-up (saving a checkpoint) is ignored."""
+    old = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    install_signal_handlers()
+    cleaned = False
+    try:
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1.0)  # the handler runs at the next bytecode; the sleep is only a bound
+            pytest.fail("SIGTERM did not raise Stop")
+        except Stop:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)
+            cleaned = True
+    finally:
+        signal.signal(signal.SIGTERM, old[0])
+        signal.signal(signal.SIGINT, old[1])
+    assert cleaned
+
+
+# ---- 3, 4: a neighbour's message cannot change whom a node waits for or poison its table ----------
+
+
+def make_node(tmp_path: Path) -> Node:
+    """Node D0 of grid B, offline."""
+    rc = run_config()
+    node = Node(offline("node", "D0", rc), rc, "D0")
+    node.svc.log = lambda *a, **k: None  # no session to log on
+    return node
+
+
+def test_a_far_future_tick_does_not_change_whom_a_node_waits_for(tmp_path):
+    """Finding 3: an nb message with tick 10^9 (or any tick outside the window) leaves membership alone."""
+    node = make_node(tmp_path)
+    j = node.neighbours[0]
+    node.svc.members.update(node.keys.alive("node", j, "0" * 24), False)
+    for t_node in (None, 7):  # before the start and while ticking
+        node.t, node.member_from = t_node, {}
+        for tick in (10**9, node.timeline.total + 1, 50):
+            node._on_neighbour(wire.Neighbour(RUN, tick, j, value=-1.0, reward=-1.0), node.keys.nb(j))
+        assert node.member_from == {}, t_node  # 50 is beyond t + AHEAD_TICKS too
+    node.t = 7
+    node._on_neighbour(wire.Neighbour(RUN, 8, j, value=-1.0, reward=-1.0), node.keys.nb(j))
+    assert node.member_from == {j: 8}, "a message within the window is how a neighbour joins"
+    assert node.svc.bad["future"] >= 4
+
+
+def test_values_beyond_what_the_model_allows_are_refused(tmp_path):
+    """Finding 4: |V| <= max step cost / (1 - gamma), |R| <= max step cost; 1e300 would be inf in float32."""
+    node = make_node(tmp_path)
+    j = node.neighbours[0]
+    node.t = 3
+    bound = spaces.max_step_cost(node.grid) / (1 - node.rc.experiment.learning.gamma)
+    assert bound == pytest.approx(float(np.sum(node.grid.city_v_des_volt)) * 20)
+    for value, reward in ((1e300, -1.0), (-2 * bound, -1.0), (-1.0, -1e300), (-1.0, 2 * bound)):
+        node._on_neighbour(wire.Neighbour(RUN, 3, j, value=value, reward=reward), node.keys.nb(j))
+    assert node.nb == {} and node.svc.bad["out-of-range"] == 4
+    node._on_neighbour(wire.Neighbour(RUN, 3, j, value=-bound, reward=-spaces.max_step_cost(node.grid)),
+                       node.keys.nb(j))
+    assert list(node.nb[3]) == [j], "the model's extreme values are fine"
+
+
+def test_the_decoder_refuses_non_finite_numbers():
+    """Finding 4: NaN and inf never pass the wire, in a value or in a line's voltage."""
+    nb = msgpack.packb({"v": 1, "k": "nb", "run": RUN, "tick": 1, "from": "D1", "value": math.nan, "reward": None})
+    obs = msgpack.packb({"v": 1, "k": "obs", "run": RUN, "tick": 1, "from": "plant", "state": 0, "act_state": None,
+                         "reward": None, "final": False, "v_own_volt": 1.0, "lines": [[0, math.inf, 0]]})
+    for data in (nb, obs):
+        with pytest.raises(wire.WireError) as e:
+            wire.decode(data, RUN)
+        assert e.value.reason == "field-type"
+
+
+# ---- 5: the orchestrator survives bad logs and other runs' readies ----------------------------------
+
+
+def log_bytes(data) -> bytes:
+    return msgpack.packb({"v": 1, "k": "log", "run": RUN, "tick": 0, "from": "D3", "event": "x", "data": data},
+                         use_bin_type=True)
+
+
+@pytest.mark.parametrize("data", [{"b": b"\x00bytes"}, nested(1000), {"x": list(range(5000))}, {"f": math.inf}],
+                         ids=["bytes", "1000-deep", "5000-items", "inf"])
+def test_log_data_must_be_plain(data):
+    """Finding 5: a log whose data the event log cannot write (bytes, deep, huge, inf) is refused on the wire."""
+    with pytest.raises(wire.WireError) as e:
+        wire.decode(log_bytes(data), RUN)
+    assert e.value.reason == "log-data"
+    assert wire.decode(log_bytes({"ok": [1, 2.5, "x", None, {"y": True}]}), RUN).data["ok"][4] == {"y": True}
+
+
+def test_a_ready_of_another_configuration_does_not_end_a_run_that_is_going(tmp_path):
+    """Finding 5: during the ticks a mismatched ready is refused and counted; before them it is a clear error."""
+    rc = run_config()
+    orch = Orchestrator(offline("orchestrator", "orchestrator", rc), rc, tmp_path, progress=False)
+    try:
+        with pytest.raises(OrchestratorError, match="different configuration"):
+            orch._on_ready("node/D3", {"digest": "0" * 16, "instance": "x"})
+        orch.granted = 256  # the run is going
+        orch._on_ready("node/D3", {"digest": "0" * 16, "instance": "x"})
+        assert orch.svc.bad["other-digest"] == 1
+    finally:
+        orch.events.close()
+    refused = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
+    assert [e["who"] for e in refused if e["event"] == "refused"] == ["node/D3"]
+
+
+# ---- 6: duplicates are refused ---------------------------------------------------------------------------
+
+
+def test_an_older_live_instance_of_the_same_process_is_detected(monkeypatch):
+    """Finding 6: a newcomer sees its older twin and refuses after the grace; the older one goes on."""
+    rc = run_config()
+    svc = offline("node", "D0", rc)
+    role = Role(svc, rc, "D0", "node-D0")
+    role.ROLE = "node"
+    older, newer = "0" * 24, "f" * 24
+    assert older < svc.instance < newer, "instance ids sort by start time"
+    svc.members.update(svc.keys.alive("node", "D0", newer), False)
+    assert not role.duplicate(), "a newer twin is its problem, not ours"
+    svc.members.update(svc.keys.alive("node", "D0", older), False)
+    assert role.duplicate(), "within the grace (a restart after kill -9) it waits"
+    monkeypatch.setattr("dvf.service.DUPLICATE_GRACE_S", 0.0)
+    time.sleep(0.01)
+    with pytest.raises(RunError, match="node D0 already runs in run B-dvf-s0-t0"):
+        role.duplicate()
+    svc.members.update(svc.keys.alive("node", "D0", older), True)
+    assert not role.duplicate(), "the twin went: carry on"
+
+
+# ---- 7, 8: dvf up checkpoints by default, shows a failed child's error and never ends in a traceback --------
+
+
+def test_dvf_up_checkpoints_by_default_and_passes_an_explicit_zero():
+    """Finding 7: every process of dvf up checkpoints every CHECKPOINT_EVERY ticks unless told otherwise."""
+    p = cli.build_parser()
+    args = p.parse_args(["up", "--grid", "B"])
+    assert args.checkpoint_every == flags.CHECKPOINT_EVERY > 0
+    argv = flags.common_argv(p.parse_args(["up", "--grid", "B", "--checkpoint-every", "0"]))
+    assert flag_value(argv, "--checkpoint-every") == "0"
+
+
+def test_a_run_without_a_summary_is_one_line(tmp_path, monkeypatch, capsys):
+    """Finding 7: dvf up whose orchestrator ended without summary.json says so in one line, exit 2."""
+    monkeypatch.setattr(launcher, "_up_new", lambda args: 0)
+    code = cli.main(["up", "--grid", "B", "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "without a readable" in err[0] and "--resume" in err[0]
+
+
+def test_bad_pids_json_is_one_line(tmp_path):
+    """Finding 9: a pids.json whose argv is a string (or any other shape) is a usage error, not FileNotFoundError."""
+    for rows in ([{"role": "orchestrator", "id": "orchestrator", "argv": "python -m orchestrator"}], [], {"a": 1},
+                 [{"role": "orchestrator", "id": "orchestrator", "argv": ["python", 3]}]):
+        (tmp_path / "pids.json").write_text(json.dumps(rows))
+        with pytest.raises(UsageError, match="not a pids.json written by dvf up"):
+            launcher.resume(tmp_path)
+
+
+# ---- 9: bad input is one line ------------------------------------------------------------------------
+
+
+def star(n_lines: int) -> str:
+    """A distributor D0 with n_lines lines: one to the provider, the rest to cities."""
+    body = ['name = "star"', '[[providers]]\nid = "P"\nvolt = 100.0', '[[distributors]]\nid = "D0"',
+            '[[lines]]\nid = 0\na = "P"\nb = "D0"']
+    for k in range(1, n_lines):
+        body += [f'[[cities]]\nid = "C{k}"\nv_des_volt = 10.0', f'[[lines]]\nid = {k}\na = "D0"\nb = "C{k}"']
+    return "\n".join(body) + "\n"
+
+
+def test_a_distributor_with_too_many_lines_is_refused_in_one_line():
+    """Finding 9: 20 lines overflowed int64 (negative states); now the grid is refused, naming the node."""
+    import tomllib
+
+    with pytest.raises(GridError, match="distributor 'D0' has 20 lines") as e:
+        grid_from_dict(tomllib.loads(star(20)), "star.toml")
+    assert "\n" not in str(e.value)
+    g = grid_from_dict(tomllib.loads(star(6)), "star.toml")
+    assert g.table_entries == int(g.n_states[0]) * 3**6 > 0
+
+
+def test_tables_larger_than_memory_are_one_line():
+    """Finding 9: numpy's 12-line _ArrayMemoryError traceback becomes one line with the size and the fix."""
+    with pytest.raises(TableMemoryError, match="GiB") as e:
+        check_table_memory(10**12, 4)
+    assert "\n" not in str(e.value)
+    check_table_memory(1000, 4)
+
+
+@pytest.mark.parametrize("sets", [["protocol=3"], ["protocol.seed=1", "protocol.seed.x=2"], ["protocol..seed=1"]])
+def test_malformed_overrides_are_config_errors(sets):
+    """Finding 9: `--set protocol=3` (with the protocol flags beside it) was a TypeError."""
+    with pytest.raises(ConfigError):
+        parse_overrides([*sets, "protocol.learn_steps=10"])
+
+
+def test_wire_schema_must_be_the_integer_one():
+    """Finding 9: v 1.0 and v true equal 1 in Python but are no schema version; reasons are named."""
+    good = {"v": 1, "k": "nb", "run": RUN, "tick": 1, "from": "D1", "value": -1.0, "reward": None}
+    assert wire.decode(msgpack.packb(good), RUN).value == -1.0
+    for v in (1.0, True, 2, "1"):
+        with pytest.raises(wire.WireError) as e:
+            wire.decode(msgpack.packb({**good, "v": v}), RUN)
+        assert e.value.reason == "schema"
+    reasons = {}
+    for name, data in (("garbage", b"\xc1"), ("not-a-map", msgpack.packb([1])), ("too-big", b"\x00" * (2 << 20)),
+                       ("unknown-kind", msgpack.packb({**good, "k": "zz"})),
+                       ("header", msgpack.packb({**good, "tick": -1})),
+                       ("missing-field", msgpack.packb({k: v for k, v in good.items() if k != "value"}))):
+        with pytest.raises(wire.WireError) as e:
+            wire.decode(data, RUN)
+        reasons[name] = e.value.reason
+    assert reasons == {k: k for k in reasons}
+
+
+def test_grid_files_that_are_not_utf8_or_have_a_negative_provider_are_one_line(tmp_path):
+    """Finding 9: a UnicodeDecodeError traceback, and a provider at -100 V accepted."""
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes(CHAIN3.replace('"chain3"', '"ch\xe4in"').encode("latin-1"))
+    with pytest.raises(GridError, match="UTF-8"):
+        load_grid(bad)
+    neg = tmp_path / "neg.toml"
+    neg.write_text(CHAIN3.replace("volt = 100.0", "volt = -100.0"))
+    with pytest.raises(GridError, match="volt"):
+        load_grid(neg)
+
+
+# ---- on a whole grid -----------------------------------------------------------------------------------------
+
+
+def endpoint_and_run(out: Path) -> tuple[str, str]:
+    argv = pid_of(out, "orchestrator")["argv"]
+    return flag_value(argv, "--listen"), flag_value(argv, "--run-id")
+
+
+def started(out: Path, timeout: float = 90, tick: int = 0) -> bool:
+    """Whether the run at `out` logged the cost of `tick` within timeout seconds."""
+    return wait_until(lambda: (out / "pids.json").exists() and last_tick(out) >= tick, timeout)
+
+
+@pytest.mark.distributed
+@pytest.mark.timeout(150)
+@pytest.mark.parametrize("target", ["pid", "group"])
+def test_sigterm_to_dvf_up_stops_every_child_even_under_a_flood(tmp_path, target):
+    """Findings 1 and 2: SIGTERM to dvf up's PID (what docker stop, systemd or kill send) orphaned its
+    children; SIGTERM to the group while garbage arrives was swallowed by a decoder 1 time in 10."""
+    up = start_up(tmp_path, "--grid", "B", "--learn-steps", "100000", "--eval-steps", "0")
+    stop, sent, th = threading.Event(), [0], None
+    try:
+        assert started(tmp_path, tick=20)
+        pids = [r["pid"] for r in read_pids(tmp_path)]
+        th = threading.Thread(target=publish_forgeries, args=(*endpoint_and_run(tmp_path), stop, sent), daemon=True)
+        th.start()
+        assert wait_until(lambda: sent[0] > 500, 30)
+        if target == "pid":
+            os.kill(up.pid, signal.SIGTERM)
+        else:
+            os.killpg(up.pid, signal.SIGTERM)
+        assert up.wait(timeout=30) == 130
+        assert wait_until(lambda: not any(alive(p) for p in pids), 20), "processes left running"
+    finally:
+        stop.set()
+        if th is not None:
+            th.join(timeout=10)
+        stop_group(up)
+    assert (tmp_path / "checkpoints" / "node-D0.ckpt").exists(), "the children saved their tables on the way out"
+
+
+def processes_of(out: Path) -> list[int]:
+    """Live processes whose command line names `out` (every process dvf up starts has it in its argv)."""
+    found = []
+    for d in Path("/proc").glob("[0-9]*"):
+        try:
+            if str(out).encode() in (d / "cmdline").read_bytes() and alive(int(d.name)):
+                found.append(int(d.name))
+        except OSError:
+            continue
+    return found
+
+
+@pytest.mark.distributed
+@pytest.mark.timeout(240)
+def test_sigterm_to_dvf_up_at_any_moment_of_its_start_leaves_no_process(tmp_path):
+    """Finding 2, "at any moment": while it spawns, while the children import, meet and start."""
+    for k, delay_s in enumerate((0.05, 0.3, 0.8, 1.5, 3.0)):
+        out = tmp_path / f"run{k}"
+        up = start_up(out, "--grid", "B", "--learn-steps", "100000", "--eval-steps", "0")
+        try:
+            time.sleep(delay_s)  # the moment of the fault, not a wait for a condition
+            os.kill(up.pid, signal.SIGTERM)
+            code = up.wait(timeout=40)
+            assert code in (130, -signal.SIGTERM), (delay_s, code)  # -15: it had not installed its handler yet
+            assert wait_until(lambda o=out: not processes_of(o), 20), f"left running after SIGTERM at {delay_s} s"
+        finally:
+            stop_group(up)
+
+
+@pytest.mark.distributed
+@pytest.mark.timeout(120)
+def test_a_failed_child_ends_dvf_up_at_once_with_its_error_line(tmp_path):
+    """Finding 8: a node refusing a truncated checkpoint used to show only a stall, 32 s later."""
+    ckpt = tmp_path / "ck"
+    ckpt.mkdir()
+    (ckpt / "node-D0.ckpt").write_bytes(b"DVFCKPT1" + b"\x00" * 20)
+    t0 = time.monotonic()
+    p = subprocess.run([*DVF, "up", "--grid", "B", "--learn-steps", "2000", "--eval-steps", "0", "--checkpoint-dir",
+                        str(ckpt), "--out", str(tmp_path / "out")], cwd=ROOT, capture_output=True, text=True,
+                       timeout=100)
+    took = time.monotonic() - t0
+    assert p.returncode == 2, p.stderr
+    line = [x for x in p.stderr.splitlines() if x.startswith("dvf up: node D0 failed")]
+    assert line and str(ckpt / "node-D0.ckpt") in line[0] and "delete or move it away" in line[0], p.stderr
+    assert took < 60, f"took {took:.0f} s"
+    assert not any(alive(r["pid"]) for r in read_pids(tmp_path / "out"))
+
+
+@pytest.mark.distributed
+@pytest.mark.timeout(150)
+def test_garbage_and_forgeries_on_every_key_change_nothing(tmp_path):
+    """Finding 12 (and 3, 4, 5): the whole run under garbage and forgeries gives the clean run's cost series."""
+    learn, evals = 1500, 300
+    up = start_up(tmp_path, "--grid", "B", "--learn-steps", str(learn), "--eval-steps", str(evals))
+    stop, sent, th = threading.Event(), [0], None
+    try:
+        assert started(tmp_path, tick=20)  # the forgeries' tick 5 is stale by now, in every process
+        th = threading.Thread(target=publish_forgeries, args=(*endpoint_and_run(tmp_path), stop, sent), daemon=True)
+        th.start()
+        assert up.wait(timeout=120) == 0
+    finally:
+        stop.set()
+        if th is not None:
+            th.join(timeout=10)
+        stop_group(up)
+    summary = read_summary(tmp_path)
+    assert summary["runs"][0]["cost_series_sha256"] == engine_sha256("B", "dvf", steps_cfg(learn, evals))
+    reasons = {r for per in summary["bad_messages"].values() for r in per}
+    assert sent[0] > 1000
+    assert {"garbage", "schema", "too-big", "future", "out-of-range", "spoof", "log-data"} <= reasons, reasons
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_the_signal_tests_pass_with_both_cores_busy():
+    """Finding 13: the signal tests, with two busy-loop processes beside them (CI runs them idle too)."""
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "distributed",
+                            "-k", "signal or sigterm", "tests/test_distributed.py", "tests/test_faults.py",
+                            "tests/test_reliability.py"], cwd=ROOT, capture_output=True, text=True, timeout=840)
+    finally:
+        for b in busy:
+            b.kill()
+            b.wait(timeout=10)
+    assert p.returncode == 0, p.stdout[-4000:]
+    assert " passed" in p.stdout and "deselected" in p.stdout, p.stdout[-2000:]
