@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+import uuid
 from pathlib import Path
 
 import msgpack
@@ -425,7 +426,8 @@ def test_the_signal_tests_pass_with_both_cores_busy():
     try:
         p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "distributed",
                             "-k", "signal or sigterm", "tests/test_distributed.py", "tests/test_faults.py",
-                            "tests/test_reliability.py"], cwd=ROOT, capture_output=True, text=True, timeout=840)
+                            "tests/test_reliability.py"], cwd=ROOT, capture_output=True, text=True, timeout=840,
+                           env={**os.environ, "DVF_TEST_SESSION": uuid.uuid4().hex})  # its own processes only
     finally:
         for b in busy:
             b.kill()
