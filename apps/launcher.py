@@ -96,7 +96,6 @@ def _launch(rows: list[dict], out_dir: Path) -> int:
         (out_dir / "pids.json").write_text(json.dumps(rows, indent=1))
         return _supervise(rows, procs, logs)
     except Stop:
-        _stop(procs, grace=STOP_GRACE_S, term_first=True)
         return 130
     finally:
         _stop(procs, grace=STOP_GRACE_S, term_first=True)  # nothing outlives dvf up, however it ends

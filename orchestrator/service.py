@@ -109,13 +109,13 @@ class Orchestrator(Role):
 
     def _on_ready(self, who: str, data: dict) -> None:
         digest = data.get("digest")
-        if digest != self.rc.digest and self.granted:
-            # A run that is going is not ended by someone else's process (or a forged message).
-            self.svc.bad["other-digest"] += 1
-            self.events.write("refused", who=who, reason="ready with another configuration's digest",
-                              digest=str(digest)[:64])
-            return
         if digest != self.rc.digest:
+            if self.granted:
+                # A run that is going is not ended by someone else's process (or a forged message).
+                self.svc.bad["other-digest"] += 1
+                self.events.write("refused", who=who, reason="ready with another configuration's digest",
+                                  digest=str(digest)[:64])
+                return
             raise OrchestratorError(
                 f"{who} runs a different configuration (digest {digest}, mine {self.rc.digest}); "
                 f"start every process with the same --grid, --algorithm, --seed, --trial, steps and --run-id")
