@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from dvf.errors import EXIT_USAGE, DvfError
@@ -31,13 +32,20 @@ def main(argv: list[str] | None = None, commands: tuple[str, ...] = COMMANDS) ->
     ap = build_parser(commands)
     args = ap.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
     except DvfError as e:
         print(f"dvf {args.command}: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
+        code = EXIT_USAGE
     except (KeyboardInterrupt, Stop):
         print(f"dvf {args.command}: interrupted", file=sys.stderr)
-        return 130
+        code = 130
+    if getattr(args, "end_process", False):
+        # A Zenoh process has closed its session and written its files by now: end it here, since
+        # the interpreter's own exit waits on every leftover non-daemon thread (zenoh's included).
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 if __name__ == "__main__":

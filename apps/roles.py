@@ -39,15 +39,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     flags.add_transport(p)
     p.add_argument("--out", default="runs/up", help="output directory (default runs/up)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_orchestrator)
+    p.set_defaults(func=cmd_orchestrator, end_process=True)
 
     p = sub.add_parser("plant", help="the plant process of a distributed run")
     flags.add_run(p)
     flags.add_transport(p)
-    p.set_defaults(func=cmd_plant)
+    p.set_defaults(func=cmd_plant, end_process=True)
 
     p = sub.add_parser("node", help="one distributor process of a distributed run")
     p.add_argument("--id", required=True, help="distributor id, e.g. D2")
     flags.add_run(p)
     flags.add_transport(p)
-    p.set_defaults(func=cmd_node)
+    p.set_defaults(func=cmd_node, end_process=True)

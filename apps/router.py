@@ -39,4 +39,4 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add `dvf router`."""
     p = sub.add_parser("router", help="a Zenoh router for client-mode deployments (compose, many hosts)")
     flags.add_transport(p, mode="router")
-    p.set_defaults(func=cmd_router)
+    p.set_defaults(func=cmd_router, end_process=True)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 import queue
 import resource
+import sys
+import threading
 import time
 import uuid
 from collections import Counter
@@ -28,6 +30,7 @@ HELLO_EVERY_S = 0.5  # s between repeated hello / ready logs while a process wai
 # s an older live instance of this very process may take to vanish before this one refuses to run:
 # a restart after kill -9 can see its predecessor's token until the peers notice the closed link.
 DUPLICATE_GRACE_S = 5.0
+CLOSE_TIMEOUT_S = 5.0  # s the session's close may take on the way out
 
 Handler = Callable[[wire.Msg, str], None]  # (message, key it came on)
 
@@ -71,16 +74,28 @@ class Service:
         return self
 
     def __exit__(self, *exc) -> None:
-        for e in reversed(self._entities):
-            try:
-                e.undeclare()
-            except Exception:  # noqa: BLE001,S110 - best effort on the way out
-                pass
+        entities, session = list(reversed(self._entities)), self.session
         self._entities.clear()
         self._pubs.clear()
-        if self.session is not None:
-            self.session.close()
-            self.session = None
+        self.session = None
+
+        def close() -> None:
+            for e in entities:
+                try:
+                    e.undeclare()
+                except Exception:  # noqa: BLE001,S110 - best effort on the way out
+                    pass
+            if session is not None:
+                session.close()
+
+        # A daemon thread with a deadline: a process that has done its work must end even if zenoh's
+        # close blocks (a run's orchestrator once sat in it for minutes after its summary was written).
+        closer = threading.Thread(target=close, name="zenoh-close", daemon=True)
+        closer.start()
+        closer.join(CLOSE_TIMEOUT_S)
+        if closer.is_alive():
+            print(f"dvf {self.role} {self.ident}: the zenoh session did not close within {CLOSE_TIMEOUT_S:g} s; "
+                  f"ending without it", file=sys.stderr, flush=True)
 
     # ---- receiving ---------------------------------------------------------------------------
     def subscribe(self, key: str, tag: str) -> None:

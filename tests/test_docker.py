@@ -87,7 +87,8 @@ class Grid:
                 break
             time.sleep(0.5)
         tail = [f"{e.get('event')} {e.get('who', e.get('id'))} {e.get('tick', '')}" for e in self.events()[-15:]]
-        pytest.fail(f"{what} (within {timeout:g} s); last events: {tail}")
+        state = self.inspect("orchestrator", "{{.State.Status}} exit={{.State.ExitCode}} restarts={{.RestartCount}}")
+        pytest.fail(f"{what} (within {timeout:g} s); last events: {tail}; orchestrator {state}; logs:\n{self.logs()}")
 
     def logs(self) -> str:
         return self.compose("logs", "--no-color", "--tail", "20").stdout[-4000:]

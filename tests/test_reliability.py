@@ -207,6 +207,37 @@ def test_an_older_live_instance_of_the_same_process_is_detected(monkeypatch):
     assert not role.duplicate(), "the twin went: carry on"
 
 
+def test_a_session_close_that_blocks_does_not_keep_the_process(monkeypatch, capsys):
+    """A role that has done its work ends even if zenoh's close blocks: the close has a deadline."""
+    release = threading.Event()
+
+    class StuckSession:
+        def close(self) -> None:
+            release.wait(60)
+
+    svc = offline("orchestrator", "orchestrator", run_config())
+    svc.session = StuckSession()
+    monkeypatch.setattr("dvf.service.CLOSE_TIMEOUT_S", 0.2)
+    t0 = time.monotonic()
+    svc.__exit__(None, None, None)
+    waited = time.monotonic() - t0
+    release.set()
+    assert waited < 30, "the close has a deadline"
+    assert "did not close within 0.2 s; ending without it" in capsys.readouterr().err
+    assert svc.session is None
+
+
+def test_a_role_process_ends_even_with_a_non_daemon_thread_left(tmp_path):
+    """The role commands end the process when done: a leftover non-daemon thread cannot keep it alive."""
+    code = ("import threading, sys\n"
+            "from apps import cli\n"
+            "threading.Thread(target=threading.Event().wait, daemon=False).start()\n"
+            "sys.exit(cli.main(['node', '--id', 'D9', '--grid', 'B'], commands=('roles',)))\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert p.returncode == 2, p.stderr
+    assert "dvf node: error:" in p.stderr and "D9" in p.stderr
+
+
 # ---- 7, 8: dvf up checkpoints by default, shows a failed child's error and never ends in a traceback --------
 
 
