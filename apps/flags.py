@@ -14,6 +14,7 @@ from plant.grid import load_grid
 GRID_HELP = "grid name (A, B, C, D) or path to a grid TOML"
 # Ticks between checkpoints: what a kill -9 may cost to replay; no measurable loss of ticks/s (README "Faults").
 CHECKPOINT_EVERY = 1000
+RECOVERY_MODES = ("continue", "exact")
 
 
 def add_protocol(p: argparse.ArgumentParser, trials: bool = True) -> None:
@@ -62,6 +63,10 @@ def add_run(p: argparse.ArgumentParser, grid_required: bool = True) -> None:
     p.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=CHECKPOINT_EVERY,
                    help=f"ticks between checkpoints when there is a --checkpoint-dir (dvf up always has one); "
                         f"0 = only when the process stops (default {CHECKPOINT_EVERY})")
+    p.add_argument("--recovery", default="continue", choices=RECOVERY_MODES,
+                   help="after a process dies: continue (it rejoins where the run is) or exact (every process rolls "
+                        "back to the last common checkpoint and replays: the same result as a run with no fault; "
+                        "needs --checkpoint-every > 0) (default continue)")
 
 
 def run_config(args: argparse.Namespace) -> RunConfig:
@@ -73,9 +78,11 @@ def run_config(args: argparse.Namespace) -> RunConfig:
         raise UsageError("--trial must be >= 0")
     if args.checkpoint_every < 0:
         raise UsageError("--checkpoint-every must be >= 0")
+    if args.recovery == "exact" and args.checkpoint_every == 0:
+        raise UsageError("--recovery exact rolls back to periodic checkpoints: give --checkpoint-every > 0")
     rc = RunConfig.of(grid, args.algorithm, args.trial, cfg, args.run_id, tick_timeout_s=args.tick_timeout,
                       start_timeout_s=args.start_timeout, checkpoint_dir=args.checkpoint_dir,
-                      checkpoint_every=args.checkpoint_every)
+                      checkpoint_every=args.checkpoint_every, recovery=args.recovery)
     check_run_id(rc.run_id)
     return rc
 
@@ -96,7 +103,7 @@ def common_argv(args: argparse.Namespace) -> list[str]:
                       ("--eval-steps", args.eval_steps), ("--episode-steps", args.episode_steps),
                       ("--run-id", args.run_id), ("--tick-timeout", args.tick_timeout),
                       ("--start-timeout", args.start_timeout), ("--checkpoint-dir", args.checkpoint_dir),
-                      ("--checkpoint-every", args.checkpoint_every)):
+                      ("--checkpoint-every", args.checkpoint_every), ("--recovery", args.recovery)):
         if val is not None:
             out += [flag, str(val)]
     for s in args.set or []:

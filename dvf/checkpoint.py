@@ -247,6 +247,11 @@ def save(path: Path, arrays: dict[str, np.ndarray], meta: dict, *, force: bool =
                 os.unlink(tmp)
 
 
+# Snapshots each process keeps: processes run within one snapshot interval of each other, so the newest
+# two always include one that every process holds (README "Exact recovery").
+SNAPSHOTS_KEPT = 2
+
+
 class RoleCheckpoint:
     """One process's checkpoint file, `<dir>/<name>.ckpt`; its meta names the role, the id and the run's digest.
 
@@ -271,3 +276,35 @@ class RoleCheckpoint:
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             save(self.path, arrays, {**self.meta, **meta})
+
+    # ---- snapshots of exact recovery: one file per tick boundary, the newest SNAPSHOTS_KEPT kept ---------------
+    def _snapshot_path(self, tick: int) -> Path:
+        return self.path.with_name(f"{self.path.stem}@{tick}.ckpt")
+
+    def snapshots(self) -> list[int]:
+        """The ticks of the snapshots this process holds, oldest first."""
+        if self.path is None or not self.path.parent.is_dir():
+            return []
+        ticks = []
+        for p in self.path.parent.glob(f"{self.path.stem}@*.ckpt"):
+            tail = p.name[len(self.path.stem) + 1 : -len(".ckpt")]
+            if tail.isdigit() and p.name == self._snapshot_path(int(tail)).name:
+                ticks.append(int(tail))
+        return sorted(ticks)
+
+    def save_snapshot(self, tick: int, arrays: dict[str, np.ndarray], **meta) -> None:
+        """Write the snapshot of tick boundary `tick`, then drop all but the newest SNAPSHOTS_KEPT."""
+        if self.path is None:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        save(self._snapshot_path(tick), arrays, {**self.meta, **meta, "tick": tick}, force=True)
+        for old in self.snapshots()[:-SNAPSHOTS_KEPT]:
+            self._snapshot_path(old).unlink(missing_ok=True)
+
+    def load_snapshot(self, tick: int, shapes: dict[str, tuple[int, ...]] | None = None
+                      ) -> tuple[dict[str, np.ndarray], dict]:
+        """The snapshot of tick boundary `tick`; CheckpointError if it is missing, bad or of another run."""
+        if self.path is None:
+            raise CheckpointError(f"no checkpoint directory: cannot roll back to tick {tick}; "
+                                  f"start every process with --checkpoint-dir")
+        return load(self._snapshot_path(tick), {**self.meta, "tick": tick}, shapes=shapes)

@@ -222,6 +222,13 @@ class RunConfig:
     start_timeout_s: float = 60.0  # s the orchestrator waits for every process to be ready
     checkpoint_dir: str | None = None  # where processes keep their checkpoints (None: no checkpoints)
     checkpoint_every: int = 0  # ticks between checkpoints (0: only when the process stops); the CLI's default is 1000
+    # continue: a restarted process rejoins where the run is (ticks ran on without it);
+    # exact: every process rolls back to the last snapshot all of them hold and replays (README "Exact recovery")
+    recovery: str = "continue"
+
+    def __post_init__(self) -> None:
+        if self.recovery not in ("continue", "exact"):
+            raise ConfigError(f"recovery is {self.recovery!r}; use continue or exact")
 
     @property
     def stall_s(self) -> float:
@@ -255,6 +262,7 @@ class RunConfig:
             "learning": dataclasses.asdict(self.experiment.learning),
             "outages": [dataclasses.asdict(o) for o in self.experiment.outages_of(self.grid)],
             "run": self.run_id,
+            "recovery": self.recovery,
         }
         return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 

@@ -223,11 +223,21 @@ class Service:
         self._entities.append(self.session.liveliness().declare_token(key))
 
 
+class Hold(Exception):  # noqa: N818 - a command, not an error
+    """Raised out of the inbox when the orchestrator holds the run for exact recovery `epoch`."""
+
+    def __init__(self, epoch: int) -> None:
+        super().__init__(epoch)
+        self.epoch = epoch
+
+
 class Role:
     """The skeleton of a process of a run: start, then ticks, then stop; its checkpoint saved however it ends.
 
     A subclass sets ROLE, routes its messages in start() and returns whether the run got going;
-    ticks() runs until the end or a stop; stop() says bye and returns the exit code.
+    ticks() runs until the end or a stop; stop() says bye and returns the exit code. With exact
+    recovery, a hold from the orchestrator interrupts either: the role reports its snapshots, rolls
+    back to the one it is told (rollback_to) and goes on with ticks() at the go.
     """
 
     ROLE: ClassVar[str] = ""
@@ -237,16 +247,88 @@ class Role:
         self.stopped = False  # set by a `stop` from the orchestrator (or by the role itself)
         self.ckpt = RoleCheckpoint(rc.checkpoint_dir, checkpoint_name, self.ROLE, ident, rc.digest)
         self._twin_since: float | None = None
+        self.exact = rc.recovery == "exact"
+        self.epoch = 0  # the exact recovery this process last took part in
+        self._rollback: tuple[int, int] | None = None  # (epoch, tick) the orchestrator rolls back to
+        self._go = 0  # the epoch whose go came
 
     def run(self) -> int:
         """start(), ticks(), stop(); returns stop()'s exit code (0 if the run never got going)."""
         try:
-            if not self.start():
-                return 0
-            self.ticks()
+            try:
+                if not self.start():
+                    return 0
+            except Hold as h:
+                self._recover(h.epoch)
+            while True:
+                try:
+                    self.ticks()
+                    break
+                except Hold as h:
+                    self._recover(h.epoch)
             return self.stop()
         finally:
             self.save_checkpoint()  # also on SIGTERM/SIGINT: nothing learned is lost
+
+    # ---- exact recovery ----------------------------------------------------------------------------------
+    def on_control(self, m: wire.Control) -> bool:
+        """Take a hold, rollback or go of exact recovery (the others are the role's); whether it was one."""
+        if m.cmd not in ("hold", "rollback", "go"):
+            return False
+        if not self.exact:
+            self.svc.bad["not-exact"] += 1
+        elif m.cmd == "hold" and m.tick > self.epoch:
+            raise Hold(m.tick)
+        elif m.cmd == "rollback" and m.tick == self.epoch:
+            self._rollback = (m.tick, m.until)
+        elif m.cmd == "go" and m.tick == self.epoch:
+            self._go = m.tick
+        return True
+
+    def _recover(self, epoch: int) -> None:
+        """Take part in recoveries from `epoch` on (a newer hold starts over) until a go or a stop."""
+        while True:
+            try:
+                self._recover_once(epoch)
+                return
+            except Hold as h:
+                epoch = h.epoch
+
+    def _recover_once(self, epoch: int) -> None:
+        """Report the snapshots held, roll back to the tick the orchestrator names, wait for its go."""
+        self.epoch, self._rollback = epoch, None
+        deadline, last = time.monotonic() + self.rc.give_up_s, 0.0
+        while not self.stopped and self._rollback is None:
+            if time.monotonic() - last > HELLO_EVERY_S:  # repeated: the orchestrator may have missed it
+                self.svc.log(epoch, "holding", epoch=epoch, snapshots=self.ckpt.snapshots())
+                last = time.monotonic()
+            self._recovery_deadline(deadline, epoch, "rollback")
+            self.svc.pump(0.05)
+        if self.stopped:
+            return
+        tick = self._rollback[1]
+        self.rollback_to(tick)
+        last = 0.0
+        while not self.stopped and self._go < epoch:
+            # Rolled back and every peer's token seen (so its subscriptions, declared first, are known here).
+            if time.monotonic() - last > HELLO_EVERY_S and self.svc.members.all_alive(self.peers()):
+                self.svc.log(tick, "rolled-back", epoch=epoch)
+                last = time.monotonic()
+            self._recovery_deadline(deadline, epoch, "go")
+            self.svc.pump(0.05)
+
+    def _recovery_deadline(self, deadline: float, epoch: int, what: str) -> None:
+        if time.monotonic() > deadline:
+            raise RunError(f"{self.ROLE} {self.ident}: no {what} from the orchestrator for {self.rc.give_up_s:g} s "
+                           f"in recovery {epoch}; is it alive? restart it with its argv from pids.json")
+
+    def rollback_to(self, tick: int) -> None:
+        """Put this process back at snapshot `tick` (0: the start of the run)."""
+        raise NotImplementedError
+
+    def peers(self) -> list[str]:
+        """The processes ("role/id") this one sends to or hears from directly."""
+        return []
 
     def start(self) -> bool:
         """Subscribe, announce, meet the peers; whether the run got going (False: stopped first)."""

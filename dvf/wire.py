@@ -179,10 +179,12 @@ class Cost(Msg):
 
 @dataclass(frozen=True)
 class Control(Msg):
-    """Orchestrator -> all: ``cmd`` start | grant | stop | resend.
+    """Orchestrator -> all: ``cmd`` start | grant | stop | resend | hold | rollback | go.
 
-    ``until``: for start and grant, the plant may run the ticks below it; for resend, the first tick
-    whose cost the orchestrator lacks (the plant sends its costs again from there).
+    ``until``: for start, grant and go, the plant may run the ticks below it; for resend, the first tick
+    whose cost the orchestrator lacks (the plant sends its costs again from there); for rollback, the
+    snapshot tick every process goes back to. hold, rollback and go (exact recovery) carry the
+    recovery's epoch in the header's ``tick``.
     """
 
     KIND: ClassVar[str] = "ctl"
@@ -201,7 +203,7 @@ class Log(Msg):
 
 
 KINDS: dict[str, type[Msg]] = {c.KIND: c for c in (Obs, Neighbour, Request, GlobalReward, Cost, Control, Log)}
-CONTROL_COMMANDS = ("start", "grant", "stop", "resend")
+CONTROL_COMMANDS = ("start", "grant", "stop", "resend", "hold", "rollback", "go")
 
 _HEADER = {"run", "tick", "sender"}
 # (name, base type, optional) of each kind's body fields, from the annotations, computed once.

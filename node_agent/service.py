@@ -66,15 +66,44 @@ class Node(Role):
         self.s_prev: np.ndarray | None = None  # x_{t-1} and a_{t-1}: the transition the next update is of
         self.a_prev: np.ndarray | None = None
         self.restored_tick: int | None = None
-        got = self.ckpt.load(shapes={"q": self.agents.q.shape})
+        # Exact recovery restores at the orchestrator's rollback instead, from a snapshot every process holds.
+        got = None if self.exact else self.ckpt.load(shapes={"q": self.agents.q.shape})
         if got is not None:
             self.agents.q[...] = got[0]["q"]
             self.restored_tick = int(got[1]["tick"])
             self.updates = int(got[1].get("updates", 0))
 
     def save_checkpoint(self) -> None:
-        """Write the table atomically."""
-        self.ckpt.save({"q": self.agents.q}, tick=-1 if self.t is None else self.t, updates=self.updates)
+        """Write the table atomically (exact recovery keeps only its snapshots)."""
+        if not self.exact:
+            self.ckpt.save({"q": self.agents.q}, tick=-1 if self.t is None else self.t, updates=self.updates)
+
+    def _save_snapshot(self) -> None:
+        """Snapshot of tick boundary self.t: the table and the transition the next update is of."""
+        none = self.s_prev is None
+        self.ckpt.save_snapshot(self.t, {"q": self.agents.q,
+                                         "s_prev": np.zeros((1, 1), np.int64) if none else self.s_prev,
+                                         "a_prev": np.zeros((1, 1), np.int64) if none else self.a_prev},
+                                no_prev=none, updates=self.updates)
+
+    def rollback_to(self, tick: int) -> None:
+        """Back to snapshot `tick` (0: a fresh table): the observation of `tick` is the next acted on."""
+        if tick == 0:
+            self.agents.q[...] = 0.0
+            self.s_prev = self.a_prev = None
+            self.updates = 0
+        else:
+            a, meta = self.ckpt.load_snapshot(tick, shapes={"q": self.agents.q.shape})
+            self.agents.q[...] = a["q"]
+            self.s_prev, self.a_prev = (None, None) if meta["no_prev"] else (a["s_prev"], a["a_prev"])
+            self.updates = int(meta["updates"])
+        self.t = tick
+        # Anything kept from tick `tick` on is what the replay sends again (every message is a pure function
+        # of its tick and sender), so it stays.
+        self.obs = {k: m for k, m in self.obs.items() if k >= tick}
+        self.nb = {k: m for k, m in self.nb.items() if k >= tick}
+        self.grw = {k: m for k, m in self.grw.items() if k >= tick}
+        self.svc.log(tick, "restore", checkpoint_tick=tick, updates=self.updates, q_sha256=self.q_sha256())
 
     def q_sha256(self) -> str:
         """Digest of this node's table (float32 bytes, state-major)."""
@@ -94,6 +123,8 @@ class Node(Role):
         return True
 
     def _on_member(self, c: Change) -> None:
+        if self.exact:
+            return  # a neighbour or plant that is gone is waited for until the orchestrator's recovery
         plants = self.svc.members.live.get("plant/plant", set())
         if c.role == "plant" and len(plants) == 1 and plants != {self.plant_instance}:
             # The plant is a new instance alone (a restart, whichever of its join and its predecessor's
@@ -107,6 +138,8 @@ class Node(Role):
             self.svc.log(self.t or 0, "neighbour-left", neighbour=c.ident)
 
     def _on_ctl(self, m: wire.Control, key: str) -> None:
+        if self.on_control(m):
+            return
         self.started = True
         self.stopped = self.stopped or m.cmd == "stop"
 
@@ -184,6 +217,10 @@ class Node(Role):
         svc.publisher(keys.req(self.name))
         svc.publisher(keys.nb(self.name))
         svc.announce()
+        if self.exact:
+            # Every neighbour takes part from tick 0 to the end; the run starts by the orchestrator's first
+            # recovery (to tick 0, or to the snapshots of a resumed run): _meet_peers ends by its hold.
+            self.member_from = dict.fromkeys(self.neighbours, 0)
         if not self._meet_peers():
             return False
         # Neighbours present at the start take part from tick 0.
@@ -197,6 +234,10 @@ class Node(Role):
             svc.log(self.t, "joined")
         return True
 
+    def peers(self) -> list[str]:
+        """The orchestrator, the plant and this node's neighbours."""
+        return ["orchestrator/orchestrator", "plant/plant", *(f"node/{j}" for j in self.neighbours)]
+
     def _meet_peers(self) -> bool:
         """Say ready once the orchestrator, the plant and every neighbour are seen, until the run starts.
 
@@ -204,7 +245,7 @@ class Node(Role):
         from now on is lost.
         """
         svc = self.svc
-        needed = ["orchestrator/orchestrator", "plant/plant", *(f"node/{j}" for j in self.neighbours)]
+        needed = self.peers()
         deadline, last, said_ready = time.monotonic() + self.rc.give_up_s, 0.0, False
         while not self.stopped:
             if svc.members.all_alive(needed) and not self.duplicate():
@@ -214,7 +255,7 @@ class Node(Role):
                 if not said_ready or time.monotonic() - last > HELLO_EVERY_S:
                     self.hello(0, "ready")
                     said_ready, last = True, time.monotonic()
-                if self.started or self.obs:
+                if (self.started or self.obs) and not self.exact:
                     return True
             if time.monotonic() > deadline:
                 missing = [w for w in needed if not svc.members.alive(w)]
@@ -235,6 +276,13 @@ class Node(Role):
 
     def _next_observation(self) -> wire.Obs | None:
         """The observation to act on next (following a plant that skipped ahead or went back), or None if stopped."""
+        if self.exact:  # tick by tick, never a jump
+            if not self._wait_or_give_up(lambda: self.t in self.obs, f"observation of tick {self.t}"):
+                return None
+            if self.rc.algorithm == "global" and self.s_prev is not None and self.timeline.learns(self.t - 1) \
+                    and not self._wait_or_give_up(lambda: self.t in self.grw, f"global reward of tick {self.t}"):
+                return None
+            return self.obs.pop(self.t)
         if not self._wait_or_give_up(lambda t=self.t: any(k >= t or self.replay for k in self.obs),
                                      f"observation of tick {self.t} or later"):
             return None
@@ -287,7 +335,10 @@ class Node(Role):
                 return
             self.s_prev, self.a_prev = s_act, a
             self.t = t + 1
-            if every and self.t % every == 0:
+            if every and self.t % every == 0 and self.exact:
+                self._save_snapshot()
+                self.svc.log(self.t, "checkpoint", q_sha256=self.q_sha256())
+            elif every and self.t % every == 0:
                 self.save_checkpoint()
                 # What a restart must get back: a restore event repeats this digest.
                 self.svc.log(self.t, "checkpoint", q_sha256=self.q_sha256())
@@ -302,8 +353,13 @@ class Node(Role):
     def _learn(self, t: int, r_own: float, v_own: float) -> None:
         """Update Q[x_{t-1}, a_{t-1}] once the neighbour terms of tick t are here (or time out)."""
         if self.need_r or self.need_v:
+            # Exact recovery never updates with a term missing: a neighbour that is gone is waited for.
             complete = self.wait(lambda: all(j in self.nb.get(t, {}) for j in self._expected(t)),
-                                 self.rc.tick_timeout_s)
+                                 self.rc.give_up_s if self.exact else self.rc.tick_timeout_s)
+            if not complete and self.exact and not self.stopped:
+                raise RunError(f"node {self.name}: no value of tick {t} from "
+                               f"{', '.join(j for j in self._expected(t) if j not in self.nb.get(t, {}))} "
+                               f"for {self.rc.give_up_s:g} s; restart it with its argv from pids.json")
             if not complete:
                 self.partial_ticks += 1
                 self.svc.log(t, "timeout", missing=[j for j in self._expected(t) if j not in self.nb.get(t, {})])

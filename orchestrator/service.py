@@ -66,6 +66,12 @@ class Orchestrator(Role):
         self.held: list[tuple[int, list[str]]] = []
         self.done = 0  # ticks whose cost is in, from tick 0 without a gap
         self.wall_s = 0.0
+        # Exact recovery: the epoch of the last one (ms of the clock, so that a restarted orchestrator's is
+        # newer), the snapshots each process reported holding, those that rolled back, and whether one is due.
+        self.epoch = 0
+        self.holding: dict[str, list[int]] = {}
+        self.rolled: set[str] = set()
+        self.recovery_due = False
 
     # ---- checkpoints -----------------------------------------------------------------------------
     def save_checkpoint(self) -> None:
@@ -85,8 +91,8 @@ class Orchestrator(Role):
         return True
 
     # ---- inbox ---------------------------------------------------------------------------------
-    def _ctl(self, cmd: str, until: int) -> None:
-        self.svc.put(self.keys.ctl, wire.Control(self.keys.run, 0, "orchestrator", cmd=cmd, until=until,
+    def _ctl(self, cmd: str, until: int, epoch: int = 0) -> None:
+        self.svc.put(self.keys.ctl, wire.Control(self.keys.run, epoch, "orchestrator", cmd=cmd, until=until,
                                                  expected=self.names))
 
     def _on_member(self, c: Change) -> None:
@@ -99,6 +105,8 @@ class Orchestrator(Role):
         if m.event == "ready":
             self._on_ready(who, m.data)
             return
+        if m.event in ("holding", "rolled-back"):
+            self._on_recovery_reply(who, m)
         if m.event == "bye":
             self.byes[who] = m.data
             if who == "plant/plant":  # the highest: a forged early bye cannot undo the real one
@@ -122,6 +130,8 @@ class Orchestrator(Role):
         inst = str(data.get("instance"))
         if self.ready.get(who) != inst:
             self.events.write("ready", who=who, instance=inst)
+            if self.exact and self.taking_costs and who in self.need:
+                self.recovery_due = True  # a process came back: every process rolls back to a common snapshot
             if who == "plant/plant" and self.granted:
                 self._ctl("grant", self.granted)  # a restarted plant needs its grant again
         self.ready[who] = inst
@@ -136,6 +146,64 @@ class Orchestrator(Role):
             self.events.write("cost", tick=t, cost=c, **({"held": who} if who else {}))
             if who:
                 self.held.append((t, who))
+
+    # ---- exact recovery --------------------------------------------------------------------------
+    def _on_recovery_reply(self, who: str, m: wire.Log) -> None:
+        """A process's answer to a hold (its snapshots) or to a rollback; repeats get the command again."""
+        if who not in self.need or m.data.get("epoch") != self.epoch or not self.epoch:
+            return
+        if m.event == "holding":
+            snaps = m.data.get("snapshots")
+            every, total = self.rc.checkpoint_every, self.timeline.total
+            if not (isinstance(snaps, list) and len(snaps) <= 16 and all(
+                    isinstance(t, int) and not isinstance(t, bool) and 0 < t <= total and every and t % every == 0
+                    for t in snaps)):
+                self.svc.bad["bad-snapshots"] += 1
+                return
+            self.holding[who] = snaps
+        else:
+            self.rolled.add(who)
+
+    def _recover(self) -> None:
+        """Exact recovery: hold every process, roll all back to the newest snapshot all hold, let them go.
+
+        Starts over with a new epoch whenever another process comes back meanwhile.
+        """
+        while True:
+            self.recovery_due = False
+            self.epoch = e = max(self.epoch + 1, time.time_ns() // 1_000_000)
+            self.holding, self.rolled = {}, set()
+            self.events.write("hold", epoch=e)
+            if not self._until(lambda: self.need - set(self.holding), lambda e=e: self._ctl("hold", 0, e),
+                               "said which snapshots it holds"):
+                continue
+            tick = max(set.intersection(*(set(self.holding[w]) for w in self.need)), default=0)
+            self.costs[tick:] = np.nan
+            self.done = min(self.done, tick)
+            self.held = [(t, who) for t, who in self.held if t < tick]
+            if not self._until(lambda: self.need - self.rolled, lambda e=e, t=tick: self._ctl("rollback", t, e),
+                               "rolled back"):
+                continue
+            self.granted = max(min(self.timeline.total, tick + WINDOW), self.granted)
+            self._ctl("go", self.granted, e)
+            self.events.write("rollback", epoch=e, tick=tick, snapshots={w: self.holding[w] for w in sorted(self.need)})
+            return
+
+    def _until(self, missing, send, what: str) -> bool:
+        """send() every second until missing() is empty (True) or another recovery is due (False).
+
+        OrchestratorError naming the processes still missing after the start timeout.
+        """
+        deadline = time.monotonic() + self.rc.start_timeout_s
+        while missing():
+            if self.recovery_due:
+                return False
+            if time.monotonic() > deadline:
+                raise OrchestratorError(f"recovery {self.epoch}: {', '.join(sorted(missing()))} never {what} within "
+                                        f"{self.rc.start_timeout_s:g} s; start it again with its argv from pids.json")
+            send()
+            self.wait(lambda: not missing() or self.recovery_due, 1.0)
+        return True
 
     # ---- the run -------------------------------------------------------------------------------
     def start(self) -> bool:
@@ -158,7 +226,11 @@ class Orchestrator(Role):
             raise OrchestratorError(f"still waiting for {', '.join(missing)} after {self.rc.start_timeout_s:g} s; "
                                     f"start them with the same --run-id {keys.run} and --connect to this process")
         self.taking_costs = True
-        if restored:
+        if self.exact:
+            self._recover()  # the start, from tick 0 or from the snapshots of a resumed run
+            if not restored:
+                self.events.write("phase", phase=self.timeline.phase(0), tick=0)
+        elif restored:
             self._ctl("grant", self.granted)  # carry on: the plant and nodes already run (or restore too)
         else:
             self.granted = min(self.timeline.total, WINDOW)
@@ -194,6 +266,9 @@ class Orchestrator(Role):
         last_progress = last_resend = time.monotonic()
         while self.done < total:
             svc.pump(0.5)
+            if self.recovery_due:
+                self._recover()
+                last_progress = time.monotonic()
             if self._advance(bar):
                 last_progress = time.monotonic()
                 continue

@@ -9,7 +9,7 @@ import numpy as np
 from dvf import wire
 from dvf.config import RunConfig
 from dvf.membership import Change
-from dvf.service import HELLO_EVERY_S, Role, Service, cpu_seconds, serve, thread_cpu_seconds
+from dvf.service import HELLO_EVERY_S, Role, RunError, Service, cpu_seconds, serve, thread_cpu_seconds
 from dvf.ticks import Timeline
 from dvf.transport import TransportConfig
 from plant import spaces, topology
@@ -60,9 +60,10 @@ class CostOutbox:
             self.pending, self.held = [], {}
         self.last_flush = time.monotonic()
 
-    def rewind(self, tick: int, history: list[float]) -> None:
-        """Go back to a checkpoint's tick: its history, and a resend of all of it to whoever orchestrates now."""
-        self.history, self.t0, self.resend_from = history, tick, 0
+    def rewind(self, tick: int, history: list[float], resend_from: int | None = 0) -> None:
+        """Go back to a checkpoint's tick: its history, and a resend of it (from `resend_from`; None: none)."""
+        self.history, self.t0, self.resend_from = history, tick, resend_from
+        self.pending, self.held = [], {}
 
 
 class Plant(Role):
@@ -95,15 +96,21 @@ class Plant(Role):
         self.t = -1  # the tick whose requests are being collected
         self.t0 = 0
         self.stamps = np.zeros(self.timeline.total + 1)
+        self.republish: tuple | None = None  # what a rollback puts out again at the go: _publish's arguments
 
     # ---- inbox ---------------------------------------------------------------------------------
     def _on_member(self, c: Change) -> None:
         if c.role == "orchestrator" and c.new_instance and self.started:
             self.costs.resend_from = 0  # a restarted orchestrator lost what we sent
-        if c.role == "node" and c.gone:
+        if c.role == "node" and c.gone and not self.exact:
             self.tick_expected.discard(c.ident)  # gone: its lines hold from now on
 
     def _on_ctl(self, m: wire.Control, key: str) -> None:
+        if self.on_control(m):
+            if m.cmd == "go":
+                self.started = True
+                self.granted = max(self.granted, m.until)
+            return
         if m.cmd == "stop":
             self.stopped = True
         elif m.cmd == "resend":
@@ -162,11 +169,40 @@ class Plant(Role):
             {"no_act": s_act is None, "no_reward": r is None})
 
     def save_checkpoint(self) -> None:
-        """Write the state at the start of the last published tick."""
-        if self.snap is not None:
+        """Write the state at the start of the last published tick (exact recovery keeps only its snapshots)."""
+        if self.snap is not None and not self.exact:
             tick, arrays, flags = self.snap
             history = np.array(self.costs.history[:tick], dtype=np.float64)
             self.ckpt.save({**arrays, "history": history}, tick=tick, **flags)
+
+    def _save_snapshot(self) -> None:
+        """Snapshot of the tick boundary just published (exact recovery)."""
+        if self.snap is None:  # no checkpoint directory: a recovery replays from tick 0
+            return
+        tick, arrays, flags = self.snap
+        history = np.array(self.costs.history[:tick], dtype=np.float64)
+        self.ckpt.save_snapshot(tick, {**arrays, "history": history}, **flags)
+        self.svc.log(tick, "checkpoint")
+
+    def rollback_to(self, tick: int) -> None:
+        """Back to snapshot `tick` (0: the first reset); its observations go out again at the go."""
+        if tick == 0:
+            self.sim.reset(0)
+            self.costs.rewind(0, [], resend_from=self.costs.resend_from)
+            self.republish = (0, self.sim.node_states[0], None, None, self.sim.v_bus[0], self.sim.level[0])
+        else:
+            a, meta = self.ckpt.load_snapshot(tick)
+            self.sim.level, self.sim.v_bus, self.sim.line_state = a["sim_level"], a["sim_v_bus"], a["sim_line_state"]
+            self.costs.rewind(tick, a["history"].tolist(), resend_from=self.costs.resend_from)
+            self.sim.at_tick(tick)
+            self.republish = (tick, a["s_next"], None if meta["no_act"] else a["s_act"],
+                              None if meta["no_reward"] else a["r"], a["v_bus"], a["level"])
+        self.t0 = self.t = tick
+        self.svc.log(tick, "restore", checkpoint_tick=tick)
+
+    def peers(self) -> list[str]:
+        """The orchestrator and every node."""
+        return ["orchestrator/orchestrator", *(f"node/{n}" for n in self.names)]
 
     def _restore(self) -> int | None:
         """Put the simulation back at its checkpoint and republish that tick; returns the tick or None."""
@@ -197,7 +233,9 @@ class Plant(Role):
             svc.publisher(keys.obs(name))
         svc.announce()
         deadline, last_hello = time.monotonic() + self.rc.give_up_s, 0.0
-        while self.duplicate() or not (self.started and svc.members.all_alive(f"node/{n}" for n in self.expected)):
+        # With exact recovery the run starts by the orchestrator's first recovery: this loop ends by its hold.
+        while self.duplicate() or self.exact or not (
+                self.started and svc.members.all_alive(f"node/{n}" for n in self.expected)):
             if self.stopped or time.monotonic() > deadline:
                 return False
             if time.monotonic() - last_hello > HELLO_EVERY_S and not self.duplicate():
@@ -217,16 +255,23 @@ class Plant(Role):
         """Gather tick t's requests until all expected are in (or the tick timeout passes) and it is granted."""
         self.t, self.reqs = t, {}
         deadline = time.monotonic() + self.rc.tick_timeout_s
+        if self.exact:  # every node's request, however long it takes: a node that is gone is recovered
+            deadline = time.monotonic() + self.rc.give_up_s
+            self.tick_expected = set(self.names)
         while not self.stopped:
             granted = self.granted > t
             if granted and all(n in self.reqs for n in self.tick_expected):
                 return True
+            if self.exact and time.monotonic() > deadline:
+                missing = ", ".join(sorted(n for n in self.names if n not in self.reqs))
+                raise RunError(f"plant: no request of tick {t} from {missing} for {self.rc.give_up_s:g} s; "
+                               f"restart it with its argv from pids.json")
             if self.costs.due(not granted):
                 self.costs.flush()
             wait = deadline - time.monotonic()
-            if wait <= 0 and granted:
+            if wait <= 0 and granted and not self.exact:
                 return True  # missing requesters hold this tick
-            self.svc.pump(wait if granted else 0.5)
+            self.svc.pump(min(max(wait, 0.0), 0.5) if granted else 0.5)
         return False
 
     def _step(self, t: int) -> None:
@@ -253,13 +298,20 @@ class Plant(Role):
     def ticks(self) -> None:
         """Every tick from the start (or the checkpoint) to the end of the run."""
         every = self.rc.checkpoint_every
+        if self.republish is not None:  # the go of a recovery: the snapshot's tick goes out again
+            args, self.republish = self.republish, None
+            self._publish(*args)
+            self.stamps[args[0]] = time.perf_counter()
         for t in range(self.t0, self.timeline.total):
             if not self._collect(t):
                 return
             self._step(t)
             self.t = t + 1
             if every and (t + 1) % every == 0:
-                self.save_checkpoint()
+                if self.exact:
+                    self._save_snapshot()
+                else:
+                    self.save_checkpoint()
 
     def stop(self) -> int:
         """Bye, with the tick-time percentiles, the bad messages and the CPU used."""

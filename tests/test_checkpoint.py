@@ -328,3 +328,24 @@ def test_newlines_in_values_stay_on_one_line(path):
     with pytest.raises(CheckpointError) as e:
         ck.load(path, {"id": "D2"})
     assert_one_line(e, path)
+
+
+def test_snapshots_keep_the_newest_two_and_are_read_by_tick(tmp_path):
+    """Exact recovery's snapshots: one file per boundary, the newest SNAPSHOTS_KEPT kept, each for its own tick."""
+    rc = ck.RoleCheckpoint(str(tmp_path), "node-D0", "node", "D0", "abc")
+    assert rc.snapshots() == []
+    for tick in (250, 500, 750):
+        rc.save_snapshot(tick, {"q": np.full(3, tick, np.float32)}, updates=tick - 1)
+    (tmp_path / "node-D0@x.ckpt").write_bytes(b"not a snapshot name")  # ignored, never parsed
+    (tmp_path / "node-D01@900.ckpt").write_bytes(b"another process's")
+    assert ck.SNAPSHOTS_KEPT == 2 and rc.snapshots() == [500, 750]
+    arrays, meta = rc.load_snapshot(500)
+    assert arrays["q"].tolist() == [500.0] * 3 and meta["updates"] == 499 and meta["tick"] == 500
+    with pytest.raises(CheckpointError, match="no such file"):
+        rc.load_snapshot(250)
+    (tmp_path / "node-D0@750.ckpt").rename(tmp_path / "node-D0@1000.ckpt")  # a file under another tick's name
+    with pytest.raises(CheckpointError, match="field 'tick' is 750 in the file, expected 1000"):
+        rc.load_snapshot(1000)
+    other = ck.RoleCheckpoint(str(tmp_path), "node-D0", "node", "D0", "another digest")
+    with pytest.raises(CheckpointError, match="digest"):
+        other.load_snapshot(500)

@@ -17,10 +17,12 @@ from dvf import checkpoint
 from tests.helpers import (
     DVF,
     ROOT,
+    Run,
     alive,
     assert_every_tick_has_its_cost,
     flag_value,
     last_tick,
+    logged,
     pid_of,
     publish_forgeries,
     read_events,
@@ -32,35 +34,6 @@ from tests.helpers import (
 )
 
 pytestmark = pytest.mark.distributed
-
-
-class Run:
-    """A `dvf up` in its own process group plus the processes restarted by hand; all killed on exit."""
-
-    def __init__(self, out: Path, *args: str) -> None:
-        self.up = start_up(out, *args)
-        self.restarted: list[subprocess.Popen] = []
-
-    def restart(self, row: dict) -> subprocess.Popen:
-        """Start a process again with its command line from pids.json."""
-        p = subprocess.Popen(row["argv"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        self.restarted.append(p)
-        return p
-
-    def __enter__(self) -> Run:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for p in self.restarted:
-            if p.poll() is None:
-                p.kill()
-        if self.up.poll() is None:
-            stop_group(self.up)
-
-
-def logged(out: Path, event: str, **fields) -> list[dict]:
-    """The logged events of this kind whose fields have these values, in order."""
-    return [e for e in read_events(out) if e["event"] == event and all(e.get(k) == v for k, v in fields.items())]
 
 
 def q_sha_of_checkpoint(path: Path) -> str:

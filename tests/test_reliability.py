@@ -22,7 +22,7 @@ from apps import cli, flags, launcher
 from dvf import wire
 from dvf.config import ConfigError, ExperimentConfig, ProtocolConfig, RunConfig, parse_overrides
 from dvf.errors import RunError, UsageError
-from dvf.service import Role, Service
+from dvf.service import Hold, Role, Service
 from dvf.signals import Stop, install_signal_handlers
 from dvf.transport import TransportConfig
 from node_agent.agent import TableMemoryError, check_table_memory
@@ -182,6 +182,40 @@ def test_a_ready_of_another_configuration_does_not_end_a_run_that_is_going(tmp_p
         orch.events.close()
     refused = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
     assert [e["who"] for e in refused if e["event"] == "refused"] == ["node/D3"]
+
+
+def test_recovery_commands_outside_exact_recovery_and_bad_snapshot_lists_are_refused(tmp_path):
+    """hold/rollback/go do nothing to a `continue` run; a node of an `exact` one is held; a bad `holding` is dropped."""
+    rc = run_config(checkpoint_every=10)
+    node = Node(offline("node", "D0", rc), rc, "D0")
+    hold = wire.Control(rc.run_id, 7, "orchestrator", cmd="hold", until=0, expected=())
+    node._on_ctl(hold, "ctl")
+    assert node.svc.bad["not-exact"] == 1 and not node.started
+    exact = run_config(checkpoint_every=10, recovery="exact")
+    assert exact.digest != rc.digest  # processes of the two kinds never mix in one run
+    node = Node(offline("node", "D0", exact), exact, "D0")
+    with pytest.raises(Hold) as held:
+        node._on_ctl(hold, "ctl")
+    assert held.value.epoch == 7
+    node.epoch = 7
+    node._on_ctl(hold, "ctl")  # a repeat of the hold being answered: no new recovery
+    orch = Orchestrator(offline("orchestrator", "orchestrator", exact), exact, tmp_path, progress=False)
+    try:
+        orch.epoch = 7
+        for snaps in ([5], [10, 10**9], "10", [True], [10] * 17, None):
+            orch._on_log(wire.Log(exact.run_id, 7, "D1", event="holding", data={"epoch": 7, "snapshots": snaps}),
+                         "dvf/x/log/node/D1")
+        assert orch.svc.bad["bad-snapshots"] == 6 and orch.holding == {}
+        orch._on_log(wire.Log(exact.run_id, 7, "D1", event="holding", data={"epoch": 6, "snapshots": [10]}),
+                     "dvf/x/log/node/D1")
+        assert orch.holding == {}, "an answer to an older recovery is ignored"
+        orch._on_log(wire.Log(exact.run_id, 7, "D1", event="holding", data={"epoch": 7, "snapshots": [10, 20]}),
+                     "dvf/x/log/node/D1")
+        assert orch.holding == {"node/D1": [10, 20]}
+    finally:
+        orch.events.close()
+    with pytest.raises(ConfigError, match="recovery"):
+        run_config(recovery="sometimes")
 
 
 # ---- 6: duplicates are refused ---------------------------------------------------------------------------
