@@ -19,3 +19,23 @@ rm -f wheelhouse/*.whl
 "$PY" -m pip wheel --quiet -w wheelhouse .
 docker build --quiet --build-arg BASE="$BASE" -t dvf:latest . >/dev/null
 echo "built dvf:latest on $BASE"
+# The router of the default docker-compose.yml, eclipse/zenoh:1.10.2, cannot be pulled here: build the same
+# release of zenohd from crates.io (once per machine: the binary is cached) into a local image of that
+# name on the Debian base. ZENOHD=0 skips it (the compose file's `dvf router` override needs no zenohd).
+ZENOHD_VERSION=${ZENOHD_VERSION:-1.10.2}
+ZENOHD_IMAGE=eclipse/zenoh:$ZENOHD_VERSION
+if [ "${ZENOHD:-1}" != 0 ] && ! docker image inspect "$ZENOHD_IMAGE" >/dev/null 2>&1; then
+  cache=${DVF_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/dvf}/zenohd-$ZENOHD_VERSION
+  if [ ! -x "$cache/bin/zenohd" ]; then
+    command -v cargo >/dev/null || { echo "cargo not found: cannot build $ZENOHD_IMAGE (ZENOHD=0 skips it)" >&2; exit 3; }
+    start=$(date +%s)
+    cargo install zenohd --version "$ZENOHD_VERSION" --locked --quiet --root "$cache"
+    echo "built zenohd $ZENOHD_VERSION with cargo in $(( $(date +%s) - start )) s (cached in $cache)"
+  fi
+  ctx=$(mktemp -d)
+  cp "$cache/bin/zenohd" "$ctx/zenohd"
+  printf 'FROM %s\nCOPY zenohd /usr/local/bin/zenohd\nENTRYPOINT ["/usr/local/bin/zenohd"]\n' "$BASE" > "$ctx/Dockerfile"
+  docker build --quiet -t "$ZENOHD_IMAGE" "$ctx" >/dev/null
+  rm -rf "$ctx"
+  echo "built $ZENOHD_IMAGE from crates.io on $BASE"
+fi

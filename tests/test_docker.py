@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from apps.compose import ROUTER_PORT, compose_yaml
+from apps.compose import ROUTER_PORT, ZENOHD_IMAGE, compose_yaml
 from tests.helpers import ROOT, engine_sha256, read_events, read_summary, steps_cfg
 
 pytestmark = pytest.mark.slow
@@ -33,29 +33,36 @@ def _docker_ok() -> str | None:
 
 
 @pytest.fixture(scope="module")
-def images() -> None:
-    """dvf:latest built on the Debian base (the base is built once and cached by docker)."""
+def images() -> list[str] | None:
+    """dvf:latest and zenohd's image built on the Debian base (both cached); the build's error line, if any."""
     why = _docker_ok()
     if why:
         pytest.skip(why)
     build = subprocess.run(["bash", str(ROOT / "deploy" / "build-images.sh")], capture_output=True, text=True,
-                           timeout=800, cwd=ROOT, env={**os.environ, "PY": str(ROOT / ".venv" / "bin" / "python")})
+                           timeout=2400, cwd=ROOT, env={**os.environ, "PY": str(ROOT / ".venv" / "bin" / "python")})
+    print(build.stdout)  # what was built and how long zenohd took (pytest -s)
     if build.returncode != 0:
-        base = subprocess.run(["docker", "image", "inspect", "dvf-base:local"], capture_output=True)
-        if base.returncode != 0:  # the Debian mirror, not our code: say so and skip
+        if not _image("dvf-base:local"):  # the Debian mirror, not our code: say so and skip
             pytest.skip(f"could not build the Debian base image: {build.stderr.strip().splitlines()[-1:]}")
-        pytest.fail(f"building dvf:latest failed: {build.stderr[-2000:]}")
+        if not _image("dvf:latest"):
+            pytest.fail(f"building dvf:latest failed: {build.stderr[-2000:]}")
+    return build.stderr.strip().splitlines()[-1:] if build.returncode else None
+
+
+def _image(name: str) -> bool:
+    return subprocess.run(["docker", "image", "inspect", name], capture_output=True).returncode == 0
 
 
 class Grid:
     """One compose project of grid B with its runs directory bind-mounted from the test's tmp dir."""
 
-    def __init__(self, tmp: Path, learn: int, evals: int, every: int) -> None:
+    def __init__(self, tmp: Path, learn: int, evals: int, every: int, router: str = "dvf") -> None:
         self.runs = tmp / "runs"
         self.runs.mkdir()
         self.runs.chmod(0o777)  # the containers run as an unprivileged user
-        text = compose_yaml("B", "dvf", learn, evals, router="dvf", checkpoint_every=every)
+        text = compose_yaml("B", "dvf", learn, evals, router=router, checkpoint_every=every)
         text = text.replace("    - runs:/runs", f"    - {self.runs}:/runs")
+        text = text.replace("./configs/zenoh/", f"{ROOT}/configs/zenoh/")  # the file is written elsewhere
         text = text.replace(f'    ports:\n      - "{ROUTER_PORT}"\n', "")  # no clash with a grid the user runs
         assert ROUTER_PORT not in text
         (tmp / "docker-compose.yml").write_text(text)
@@ -102,8 +109,12 @@ def _first(events: list[dict], start: int = 0, **want) -> tuple[int, dict] | Non
 
 
 @pytest.mark.timeout(900)
-def test_docker_compose_up_learns_grid_b_like_the_engine(images, tmp_path):
-    grid = Grid(tmp_path, 900, 300, 1000)
+@pytest.mark.parametrize("router", ["zenohd", "dvf"])
+def test_docker_compose_up_learns_grid_b_like_the_engine(images, tmp_path, router):
+    """The default compose file (zenohd, built from crates.io) and its `dvf router` variant."""
+    if router == "zenohd" and not _image(ZENOHD_IMAGE):
+        pytest.skip(f"{ZENOHD_IMAGE} could not be built here: {images}")
+    grid = Grid(tmp_path, 900, 300, 1000, router)
     try:
         up = grid.compose("up", "--no-build", "--abort-on-container-exit", "--exit-code-from", "orchestrator",
                           timeout=400)

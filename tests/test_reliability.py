@@ -460,17 +460,21 @@ def test_a_failed_child_ends_dvf_up_at_once_with_its_error_line(tmp_path):
 
 
 @pytest.mark.distributed
-@pytest.mark.timeout(150)
-def test_garbage_and_forgeries_on_every_key_change_nothing(tmp_path):
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize(("learn", "evals", "recovery"), [
+    (1500, 300, "continue"),
+    pytest.param(8000, 2000, "exact", marks=pytest.mark.slow, id="long-exact"),
+])
+def test_garbage_and_forgeries_on_every_key_change_nothing(tmp_path, learn, evals, recovery):
     """Finding 12 (and 3, 4, 5): the whole run under garbage and forgeries gives the clean run's cost series."""
-    learn, evals = 1500, 300
-    up = start_up(tmp_path, "--grid", "B", "--learn-steps", str(learn), "--eval-steps", str(evals))
+    up = start_up(tmp_path, "--grid", "B", "--learn-steps", str(learn), "--eval-steps", str(evals),
+                  "--recovery", recovery)
     stop, sent, th = threading.Event(), [0], None
     try:
         assert started(tmp_path, tick=20)  # the forgeries' tick 5 is stale by now, in every process
         th = threading.Thread(target=publish_forgeries, args=(*endpoint_and_run(tmp_path), stop, sent), daemon=True)
         th.start()
-        assert up.wait(timeout=120) == 0
+        assert up.wait(timeout=500) == 0
     finally:
         stop.set()
         if th is not None:
