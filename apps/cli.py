@@ -39,6 +39,9 @@ def main(argv: list[str] | None = None, commands: tuple[str, ...] = COMMANDS) ->
     except (KeyboardInterrupt, Stop):
         print(f"dvf {args.command}: interrupted", file=sys.stderr)
         code = 130
+    except BrokenPipeError:  # `dvf grid ... | head`: the reader has what it wanted
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        code = 0
     if getattr(args, "end_process", False):
         # A Zenoh process has closed its session and written its files by now: end it here, since
         # the interpreter's own exit waits on every leftover non-daemon thread (zenoh's included).

@@ -1,4 +1,4 @@
-"""`dvf grid`, `dvf oracle` and `dvf solve`: look at a grid file, its best static setting and its voltages."""
+"""`dvf grid`, `dvf oracle`, `dvf solve` and `dvf gen`: look at a grid, its best setting and voltages, or make one."""
 
 from __future__ import annotations
 
@@ -97,6 +97,33 @@ def cmd_grid(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_gen(args: argparse.Namespace) -> int:
+    """Write a generated grid (chain, tree, mesh or ring) with its baselines in the header."""
+    from pathlib import Path
+
+    from plant.generate import GridSpec, generate
+
+    spec = GridSpec(family=args.family, distributors=args.distributors, providers=args.providers,
+                    city_share=args.city_share, branching=args.branching, ties=args.ties,
+                    max_degree=args.max_degree, seed=args.seed)
+    if args.restarts is not None and args.restarts < 0:
+        raise UsageError("--restarts must be >= 0")
+    text, g, b = generate(spec, args.name, restarts=args.restarts)
+    if args.out == "-":
+        print(text, end="")
+        return 0
+    out = Path(args.out) if args.out else Path(f"{g.name}.toml")
+    try:
+        out.write_text(text)
+    except OSError as e:
+        raise UsageError(f"cannot write {out} ({e.strerror or e}); give --out a writable path") from None
+    best = f"{b.best:.3f} ({b.method})" if b.best == b.best else "not searched"
+    print(f"wrote {out}: grid {g.name}, {g.n_dist} distributors, {g.n_lines} lines, "
+          f"{g.table_entries * 4 / 2**20:,.1f} MiB of tables per run; cost per step: all-minimum {b.all_min:.3f}, "
+          f"greedy {b.greedy:.1f}, random {b.random_mean:.1f}, best {best}")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the grid commands."""
     p = sub.add_parser("oracle", help="best static setting of a grid and the cost of random ones")
@@ -115,3 +142,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("grid", help="validate and describe a grid")
     p.add_argument("--grid", required=True, help=GRID_HELP)
     p.set_defaults(func=cmd_grid)
+
+    p = sub.add_parser("gen", help="generate a grid: a chain, radial tree, mesh or ring of any size")
+    p.add_argument("--family", default="tree", help="chain, tree (radial feeder), mesh (tree + ties) or ring "
+                   "(default tree)")
+    p.add_argument("--distributors", type=int, default=16, help="number of distributors (default 16)")
+    p.add_argument("--providers", type=int, default=1, help="providers: P0 at D0, the others at the far ends "
+                   "(default 1)")
+    p.add_argument("--city-share", dest="city_share", type=float, default=1.0,
+                   help="share of distributors that serve a city, in (0, 1] (default 1)")
+    p.add_argument("--branching", type=int, default=2, help="tree, mesh: children per distributor at most (default 2)")
+    p.add_argument("--ties", type=int, default=2, help="mesh: tie lines added to the tree (default 2)")
+    p.add_argument("--max-degree", dest="max_degree", type=int, default=4,
+                   help="lines per distributor at most: its table has up to 18**d x 3**d entries (default 4)")
+    p.add_argument("--seed", type=int, default=0, help="the grid is a function of its flags and this seed (default 0)")
+    p.add_argument("--name", help="grid name (default FAMILYN-sSEED)")
+    p.add_argument("--restarts", type=int, help="oracle restarts for the header (default: by size)")
+    p.add_argument("--out", help="file to write, - for standard output (default NAME.toml)")
+    p.set_defaults(func=cmd_gen)

@@ -21,6 +21,7 @@ class Stream(IntEnum):
     TIE = 2  # tie break among equal greedy actions
     RESET = 3  # resistor levels at an episode start (node 0 = the plant, k = line index)
     ORACLE = 4  # tools only (random settings and restarts of `dvf oracle`), never in a run
+    GENERATE = 5  # tools only (`dvf gen`: topology, cities, margins), never in a run
 
 
 def mix(z: np.ndarray) -> np.ndarray:

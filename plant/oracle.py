@@ -71,15 +71,17 @@ def _local_search(grid: Grid, starts: np.ndarray) -> tuple[float, np.ndarray]:
     return best, best_lv
 
 
-def oracle(grid: Grid, restarts: int = 200, n_random: int = 20_000, seed: int = 0) -> OracleResult:
-    """Exhaustive search where 6**lines <= EXHAUSTIVE_MAX, else local search with restarts."""
+def oracle(grid: Grid, restarts: int = 200, n_random: int = 20_000, seed: int = 0, search: bool = True) -> OracleResult:
+    """Exhaustive search where 6**lines <= EXHAUSTIVE_MAX, else local search with restarts (search False: none)."""
     n_lv, n_l = grid.physics.n_levels, grid.n_lines
     n_settings = n_lv**n_l
     u = rng.uniform(seed, 0, rng.Stream.ORACLE, 0, np.arange(n_random + restarts)[:, None], np.arange(n_l))
     draws = np.minimum((u * n_lv).astype(np.int64), n_lv - 1)
     random_cost = setting_costs(grid, draws[:n_random])
     all_min = float(setting_costs(grid, np.zeros((1, n_l), dtype=np.int64))[0])
-    if n_settings <= EXHAUSTIVE_MAX:
+    if not search:
+        method, best, best_lv = "not searched", float("nan"), np.zeros(n_l, dtype=np.int64)
+    elif n_settings <= EXHAUSTIVE_MAX:
         method = "exhaustive"
         best, best_lv = _exhaustive(grid)
     else:

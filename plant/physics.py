@@ -37,6 +37,54 @@ class Circuit:
     line_b: np.ndarray  # (L,) bus
     level_s: np.ndarray  # (n_levels,) S, conductance of each resistor level, 1 / (r0 * 2**k)
     city_load_s: np.ndarray  # (C,) S
+    tree: TreePlan | None = None  # the radial solve's plan, where it is used (see solve)
+
+
+@dataclass(frozen=True, eq=False)
+class TreePlan:
+    """Elimination order of a forest of distributors: leaves first, one wave per depth, then back up.
+
+    Each wave k lists distributors at one depth (`node`), their parents (`parent`) and the lines to
+    them (`line`); a parent gathers its children's terms in a fixed order (np.subtract.at), so a
+    batch of one gives the same bits as a row of a larger batch.
+    """
+
+    roots: np.ndarray  # (R,) one distributor per component, eliminated last
+    waves: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...]  # (node, parent, line), deepest first
+
+
+# Distributors from which a forest of them is solved by elimination along the tree instead of a dense
+# LU: O(N) per run instead of O(N^3) (bench/scale.py measures the crossover).
+TREE_SOLVE_MIN_DIST = 24
+
+
+def tree_plan(grid: Grid) -> TreePlan | None:
+    """The radial solve's plan if the distributors and their lines form a forest, else None."""
+    n = grid.n_dist
+    dd = [(li, int(a), int(b)) for li, (a, b) in enumerate(zip(grid.line_a, grid.line_b, strict=True)) if b < n]
+    nbrs: list[list[tuple[int, int]]] = [[] for _ in range(n)]
+    for li, a, b in dd:
+        nbrs[a].append((b, li))
+        nbrs[b].append((a, li))
+    depth, parent, pline, roots = [-1] * n, [-1] * n, [-1] * n, []
+    for r in range(n):
+        if depth[r] >= 0:
+            continue
+        roots.append(r)
+        depth[r], todo = 0, [r]
+        for x in todo:
+            for y, li in nbrs[x]:
+                if depth[y] < 0:
+                    depth[y], parent[y], pline[y] = depth[x] + 1, x, li
+                    todo.append(y)
+    if len(dd) != n - len(roots):  # a cycle: not a forest
+        return None
+    waves = []
+    for d in range(max(depth), 0, -1):
+        node = np.array([i for i in range(n) if depth[i] == d], dtype=np.int64)
+        waves.append((node, np.array([parent[i] for i in node], dtype=np.int64),
+                      np.array([pline[i] for i in node], dtype=np.int64)))
+    return TreePlan(np.array(roots, dtype=np.int64), tuple(waves))
 
 
 def circuit(grid: Grid) -> Circuit:
@@ -88,6 +136,7 @@ def circuit(grid: Grid) -> Circuit:
         line_b=grid.line_b.copy(),
         level_s=level_s,
         city_load_s=load_s,
+        tree=tree_plan(grid) if n >= TREE_SOLVE_MIN_DIST else None,
     )
 
 
@@ -102,6 +151,17 @@ def assemble(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None
     Sums run in a fixed order, element by element, so that a batch of one gives bit-for-bit the
     same matrix as the same row of a larger batch (the two engines must agree exactly).
     """
+    diag, rhs, g = assemble_parts(c, level, in_service)
+    b_sz, n = rhs.shape
+    gm = np.zeros((b_sz, n * n))
+    gm[:, np.arange(n) * (n + 1)] = diag
+    gm[:, c.offdiag_flat] = -g[:, c.offdiag_line]
+    return gm.reshape(b_sz, n, n), rhs
+
+
+def assemble_parts(c: Circuit, level: np.ndarray,
+                   in_service: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The nodal system's diagonal (B, N), injected currents (B, N) and line conductances (B, L)."""
     b_sz, n_lines = level.shape
     n = c.n_dist
     g_pad = np.zeros((b_sz, n_lines + 1))  # column L is padding
@@ -120,10 +180,27 @@ def assemble(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None
     rhs = np.zeros((b_sz, n))
     for j in range(c.feed_lines.shape[1]):
         rhs += g_pad[:, c.feed_lines[:, j]] * c.feed_volt[:, j]
-    gm = np.zeros((b_sz, n * n))
-    gm[:, np.arange(n) * (n + 1)] = diag
-    gm[:, c.offdiag_flat] = -g[:, c.offdiag_line]
-    return gm.reshape(b_sz, n, n), rhs
+    return diag, rhs, g
+
+
+def solve_tree(plan: TreePlan, diag: np.ndarray, rhs: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Distributor voltages (B, N) of a forest's nodal system by elimination leaves first, then back up.
+
+    Eliminating a leaf k into its parent p (line conductance g): d_p -= g^2 / d_k, b_p += g b_k / d_k;
+    then v_root = b_root / d_root and v_k = (b_k + g v_p) / d_k. No fill, no pivoting (the matrix is
+    an M-matrix: diagonally dominant, fed at every component).
+    """
+    d, b = diag.copy(), rhs.copy()
+    for node, parent, line in plan.waves:
+        gk = g[:, line]
+        dk = d[:, node]
+        np.subtract.at(d, (slice(None), parent), gk * gk / dk)
+        np.add.at(b, (slice(None), parent), gk * b[:, node] / dk)
+    v = np.empty_like(b)
+    v[:, plan.roots] = b[:, plan.roots] / d[:, plan.roots]
+    for node, parent, line in reversed(plan.waves):
+        v[:, node] = (b[:, node] + g[:, line] * v[:, parent]) / d[:, node]
+    return v
 
 
 def solve(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None) -> np.ndarray:
@@ -132,10 +209,13 @@ def solve(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None) -
     `in_service` (L,) is 1 for closed lines and 0 for open ones (a city on an open line gets 0 V).
     """
     level = np.atleast_2d(level)
-    gm, rhs = assemble(c, level, in_service)
     b_sz = level.shape[0]
     v = np.empty((b_sz, c.n_bus))
-    v[:, : c.n_dist] = np.linalg.solve(gm, rhs[..., None])[..., 0]
+    if c.tree is not None:
+        v[:, : c.n_dist] = solve_tree(c.tree, *assemble_parts(c, level, in_service))
+    else:
+        gm, rhs = assemble(c, level, in_service)
+        v[:, : c.n_dist] = np.linalg.solve(gm, rhs[..., None])[..., 0]
     if c.city_line.size:
         ratio = c.city_ratio[np.arange(c.city_line.size), level[:, c.city_line]]
         if in_service is not None:

@@ -1,5 +1,7 @@
 """DC physics against hand-solved circuits, Kirchhoff's current law and the paper's arbitration table."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -124,3 +126,46 @@ def test_batch_of_one_is_bit_identical_to_a_row_of_a_batch():
     v_all = physics.solve(c, level)
     for k in (0, 17, 63):
         np.testing.assert_array_equal(physics.solve(c, level[k : k + 1])[0], v_all[k])
+
+
+# ---- the radial solve of large grids ---------------------------------------------------------------------
+
+
+def _generated(family: str, n: int, **kw):
+    from plant.generate import GridSpec, generate_doc, set_scarcity
+
+    spec = GridSpec(family=family, distributors=n, seed=4, **kw)
+    return grid_from_dict(set_scarcity(generate_doc(spec), spec))
+
+
+@pytest.mark.parametrize(("n", "providers"), [(physics.TREE_SOLVE_MIN_DIST, 1), (64, 1), (96, 3)])
+def test_the_radial_solve_equals_the_dense_one_and_kirchhoff(n, providers):
+    g = _generated("tree", n, branching=3, providers=providers)
+    c = physics.circuit(g)
+    assert c.tree is not None, "a radial feeder this big takes the tree solve"
+    dense = dataclasses.replace(c, tree=None)
+    level = (np.arange(12 * g.n_lines).reshape(12, g.n_lines) * 7) % g.physics.n_levels
+    v = physics.solve(c, level)
+    assert np.abs(v - physics.solve(dense, level)).max() < 1e-12
+    assert np.abs(physics.kcl_residual_a(c, level, v)).max() < 1e-9
+    assert np.array_equal(physics.solve(c, level[5:6])[0], v[5]), "a batch of one is a row of a batch, bit for bit"
+
+
+def test_the_radial_solve_with_an_open_line_between_two_fed_halves():
+    g = _generated("chain", 30, providers=2)
+    c = physics.circuit(g)
+    mid = next(li for li in range(g.n_lines) if {g.line_a[li], g.line_b[li]} == {14, 15})
+    in_service = np.ones(g.n_lines)
+    in_service[mid] = 0.0
+    level = np.zeros((2, g.n_lines), dtype=np.int64)
+    level[1] = 3
+    v = physics.solve(c, level, in_service)
+    assert np.abs(v - physics.solve(dataclasses.replace(c, tree=None), level, in_service)).max() < 1e-12
+
+
+def test_grids_with_a_cycle_or_below_the_crossover_keep_the_dense_solve():
+    assert physics.circuit(_generated("ring", 40)).tree is None
+    assert physics.circuit(_generated("mesh", 40, ties=2)).tree is None
+    assert physics.circuit(_generated("tree", physics.TREE_SOLVE_MIN_DIST - 1)).tree is None
+    assert physics.circuit(load_grid("B")).tree is None  # the paper's grids: unchanged
+    assert physics.tree_plan(load_grid("B")) is not None  # (a chain is a tree all the same)
