@@ -23,24 +23,46 @@ STOP_SIGNALS = {signal.SIGTERM, signal.SIGINT}
 POLL_S = 0.1  # s between looks at the children
 
 
-def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str) -> list[dict]:
-    """[{role, id, argv}] of every process of a local run; any can be restarted by hand from argv."""
+TOPOLOGIES = ("auto", "mesh", "router")
+# auto: a peer mesh up to this many distributors, clients of one router beyond (README "Large grids":
+# an idle mesh's keep-alive traffic grows with the square of its processes, a router's linearly).
+MESH_MAX_DISTRIBUTORS = 16
+
+
+def topology_of(grid: str, topology: str) -> str:
+    """The topology to run: `auto` is mesh or router by the grid's size."""
+    if topology != "auto":
+        return topology
+    return "mesh" if load_grid(grid).n_dist <= MESH_MAX_DISTRIBUTORS else "router"
+
+
+def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str, topology: str = "mesh") -> list[dict]:
+    """[{role, id, argv}] of every process of a local run; any can be restarted by hand from argv.
+
+    mesh: every process a peer, the orchestrator listening on `endpoint`; router: a `dvf router` on
+    `endpoint` first, every process its client.
+    """
     g = load_grid(grid)
     py = [sys.executable, "-m"]
-    peer = ["--connect", endpoint, "--listen", "tcp/127.0.0.1:0"]
-    rows = [{"role": "orchestrator", "id": "orchestrator",
-             "argv": [*py, "orchestrator", *common, "--listen", endpoint, "--out", str(out_dir)]},
-            {"role": "plant", "id": "plant", "argv": [*py, "plant", *common, *peer]}]
+    rows = []
+    if topology == "router":
+        rows.append({"role": "router", "id": "router", "argv": [*py, "apps.cli", "router", "--listen", endpoint]})
+        hub = peer = ["--mode", "client", "--connect", endpoint]
+    else:
+        hub, peer = ["--listen", endpoint], ["--connect", endpoint, "--listen", "tcp/127.0.0.1:0"]
+    rows += [{"role": "orchestrator", "id": "orchestrator",
+              "argv": [*py, "orchestrator", *common, *hub, "--out", str(out_dir)]},
+             {"role": "plant", "id": "plant", "argv": [*py, "plant", *common, *peer]}]
     rows += [{"role": "node", "id": d, "argv": [*py, "node_agent", "--id", d, *common, *peer]} for d in g.distributors]
     return rows
 
 
-def up(grid: str, common: list[str], out_dir: Path, endpoint: str | None = None) -> int:
+def up(grid: str, common: list[str], out_dir: Path, endpoint: str | None = None, topology: str = "mesh") -> int:
     """Run every process of one run until the orchestrator ends; returns its exit code."""
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in ("events.jsonl", "summary.json"):  # an earlier run's files in the same directory
         (out_dir / stale).unlink(missing_ok=True)
-    return _launch(process_table(grid, common, out_dir, endpoint or free_tcp_endpoint()), out_dir)
+    return _launch(process_table(grid, common, out_dir, endpoint or free_tcp_endpoint(), topology), out_dir)
 
 
 def resume(out_dir: Path) -> int:
@@ -55,8 +77,10 @@ def resume(out_dir: Path) -> int:
     if not ok:
         raise UsageError(f"{out_dir / 'pids.json'}: missing or not a pids.json written by dvf up; "
                          f"give the --out directory of an earlier run")
-    if rows[0]["role"] != "orchestrator":
-        raise UsageError(f"{out_dir / 'pids.json'}: its first row must be the orchestrator, as dvf up writes it")
+    roles = [r["role"] for r in rows]
+    if roles.count("orchestrator") != 1 or roles.count("plant") != 1:
+        raise UsageError(f"{out_dir / 'pids.json'}: it must have one orchestrator and one plant row, as dvf up "
+                         f"writes it")
     return _launch([{k: r[k] for k in ("role", "id", "argv")} for r in rows], out_dir)
 
 
@@ -103,25 +127,36 @@ def _launch(rows: list[dict], out_dir: Path) -> int:
             f.close()
 
 
+def _end_run(rows: list[dict], procs: list[subprocess.Popen], ended: subprocess.Popen) -> None:
+    """The run is over: let its processes end by themselves, then stop the router (which never does)."""
+    roles = [p for r, p in zip(rows, procs, strict=True) if r["role"] != "router" and p is not ended]
+    _stop(roles, grace=STOP_GRACE_S)
+    _stop([p for r, p in zip(rows, procs, strict=True) if r["role"] == "router"], grace=STOP_GRACE_S,
+          term_first=True)
+
+
 def _supervise(rows: list[dict], procs: list[subprocess.Popen], logs: Path) -> int:
     """Wait for the orchestrator's exit code; a child that fails ends the run at once, with its error line."""
+    by_role = {r["role"]: p for r, p in zip(rows, procs, strict=True)}
+    orchestrator, plant = by_role["orchestrator"], by_role["plant"]
     orchestrator_killed = False
     while True:
-        code = procs[0].poll()
-        if code is not None and code < 0 and not orchestrator_killed and procs[1].poll() is None:
+        code = orchestrator.poll()
+        if code is not None and code < 0 and not orchestrator_killed and plant.poll() is None:
             # The orchestrator was killed, not finished: the run goes on without it until someone
             # starts it again (its argv is in pids.json); the plant ends when the run does.
             orchestrator_killed = True
             print(f"dvf up: the orchestrator was killed (signal {-code}); the run goes on: restart it with "
                   f"the argv in {logs.parent / 'pids.json'}", file=sys.stderr)
         if code is not None and not orchestrator_killed:
-            _stop(procs[1:], grace=STOP_GRACE_S)
+            _end_run(rows, procs, orchestrator)
             return code
-        if orchestrator_killed and procs[1].poll() is not None:
-            _stop(procs[2:], grace=STOP_GRACE_S)
-            return procs[1].returncode
-        for row, p in zip(rows[1:], procs[1:], strict=True):
-            if p.poll() is not None and p.returncode > 0:  # an error exit (a kill -9 is restarted by hand)
+        if orchestrator_killed and plant.poll() is not None:
+            _end_run(rows, procs, plant)
+            return plant.returncode
+        for row, p in zip(rows, procs, strict=True):
+            # An error exit ends the run; a kill -9 (a negative code) is restarted by hand.
+            if p is not orchestrator and p.poll() is not None and p.returncode > 0:
                 line = last_line(logs / f"{row['role']}-{row['id']}.log")
                 print(f"dvf up: {row['role']} {row['id']} failed (exit {p.returncode}): {line}", file=sys.stderr)
                 _stop(procs, grace=STOP_GRACE_S, term_first=True)
@@ -183,7 +218,7 @@ def _up_new(args: argparse.Namespace) -> int:
         ckpt = Path(args.out) / "checkpoints"
         shutil.rmtree(ckpt, ignore_errors=True)
         args.checkpoint_dir = str(ckpt)
-    return up(rc.grid_file, flags.common_argv(args), Path(args.out))
+    return up(rc.grid_file, flags.common_argv(args), Path(args.out), topology=topology_of(rc.grid_file, args.topology))
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -192,4 +227,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     flags.add_run(p, grid_required=False)
     p.add_argument("--out", default="runs/up", help="output directory (default runs/up)")
     p.add_argument("--resume", metavar="DIR", help="continue the stopped run in DIR (its pids.json and checkpoints)")
+    p.add_argument("--topology", default="auto", choices=TOPOLOGIES,
+                   help=f"mesh: every process a Zenoh peer; router: a dvf router and its clients; auto: mesh up to "
+                        f"{MESH_MAX_DISTRIBUTORS} distributors, router beyond (default auto)")
     p.set_defaults(func=cmd_up)

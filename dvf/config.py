@@ -145,6 +145,9 @@ class LearningConfig:
     eps_hold_frac: float = 0.5  # fraction of learning with epsilon = 1 [paper: 30000 of 60000]
     eps_final: float = 0.05  # epsilon at the end of learning [choice]
     eval_epsilon: float = 0.05  # exploration during evaluation [paper]
+    # MiB of float32 entries one distributor's dense Q table may take; a bigger one (or tables of a batch
+    # that would not fit in memory) makes the tables sparse: rows stored once visited, same results [choice]
+    table_budget_mib: float = 64.0
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,9 @@ class RunSpec:
     trial: int
 
 
+SPARSE_WEIGHTS_MIN_DIST = 24  # distributors from which F is summed over neighbours only (bench/scale.py)
+
+
 class LocalEngine:
     """Plant and all nodes of B runs in one process, in the tick order of dvf/ticks.py.
 
@@ -55,6 +58,15 @@ class LocalEngine:
         mats = {alg: weight_matrices(alg, adj) for alg in {r.algorithm for r in self.runs}}
         self.wr = np.stack([mats[r.algorithm][0] for r in self.runs])
         self.wv = np.stack([mats[r.algorithm][1] for r in self.runs])
+        # Large grids: sums over each node's neighbours only (the same terms in the same order).
+        self.w_sparse = None
+        if self.grid.n_dist >= SPARSE_WEIGHTS_MIN_DIST:
+            self.w_sparse = (ql.sparse_weights(self.wr), ql.sparse_weights(self.wv))
+
+    def _weighted(self, which: int, x: np.ndarray) -> np.ndarray:
+        if self.w_sparse is None:
+            return ql.weighted_sum(self.wr if which == 0 else self.wv, x)
+        return ql.weighted_sum_sparse(*self.w_sparse[which], x)
 
     def step(self) -> np.ndarray:
         """Run one tick for every run; returns the step costs (B,)."""
@@ -72,7 +84,7 @@ class LocalEngine:
             s_reset = self.plant.node_states
         a_tp1, v_tp1 = act_and_value(self.agents, t + 1, s_tp1, s_reset, tl.is_final(t + 1))
         if tl.learns(t):
-            self.agents.learn(t, self.s, self.a, ql.weighted_sum(self.wr, r_t), ql.weighted_sum(self.wv, v_tp1))
+            self.agents.learn(t, self.s, self.a, self._weighted(0, r_t), self._weighted(1, v_tp1))
         if a_tp1 is not None:
             self.s, self.a = s_tp1 if s_reset is None else s_reset, a_tp1
         self.tick = t + 1

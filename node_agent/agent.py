@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 
 import numpy as np
@@ -21,22 +22,43 @@ class TableMemoryError(DvfError, MemoryError):
 def check_table_memory(entries: int, n_runs: int) -> None:
     """TableMemoryError if n_runs tables of `entries` float32 each need more than this machine's memory."""
     need = entries * n_runs * 4
-    have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    have = physical_memory_bytes()
     if need > have:
         raise TableMemoryError(f"the Q tables of {n_runs} run(s) need {need / 2**30:,.1f} GiB ({entries:,} entries "
                                f"each), more than this machine's {have / 2**30:,.1f} GiB; run fewer trials at once "
                                f"or use a grid with fewer lines per distributor (see `dvf grid`)")
 
 
+def physical_memory_bytes() -> int:
+    """This machine's memory."""
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def wants_sparse(entries_per_node: list[int], n_runs: int, budget_mib: float) -> bool:
+    """Whether tables go sparse: a node's dense table over the budget, or the batch's over half the memory."""
+    return (max(entries_per_node) * 4 > budget_mib * 2**20
+            or sum(entries_per_node) * n_runs * 4 > physical_memory_bytes() // 2)
+
+
 class TabularAgents:
-    """Q tables of B runs x N nodes; the engine holds all nodes, a node process holds itself (1 x 1)."""
+    """Q tables of B runs x N nodes; the engine holds all nodes, a node process holds itself (1 x 1).
+
+    Dense (`q`, B x entries) unless the tables are too big (wants_sparse): then `sparse` holds only the
+    rows written so far. Both give the same actions, values and updates, bit for bit.
+    """
 
     def __init__(self, n_states, n_actions, node_ids, trials, timeline: Timeline) -> None:
-        check_table_memory(sum(int(s) * int(a) for s, a in zip(n_states, n_actions, strict=True)), len(trials))
+        entries = [int(s) * int(a) for s, a in zip(n_states, n_actions, strict=True)]
         self.layout = ql.table_layout(n_states, n_actions)
         self.trials = np.asarray(trials, dtype=np.int64)
         self.node_ids = np.asarray(node_ids, dtype=np.int64)
-        self.q = ql.new_tables(self.layout, self.trials.size)
+        self.sparse: ql.SparseRows | None = None
+        self.q: np.ndarray | None = None
+        if wants_sparse(entries, self.trials.size, timeline.learning.table_budget_mib):
+            self.sparse = ql.SparseRows(self.layout.a_max)
+        else:
+            check_table_memory(sum(entries), self.trials.size)
+            self.q = ql.new_tables(self.layout, self.trials.size)
         self.timeline = timeline
         streams = np.array([rng.Stream.EXPLORE, rng.Stream.ACTION, rng.Stream.TIE])
         # (3, B, N) keys of the three acting streams.
@@ -57,11 +79,60 @@ class TabularAgents:
         """Actions (B, N) chosen at `tick` in states s (B, N), and V(s) from the same table."""
         u = self._draws(tick)
         eps = self.timeline.epsilon(tick)
+        if self.sparse is not None:
+            return ql.act_from_rows(ql.sparse_q_rows(self.sparse, self.layout, s), self.layout, eps, u[0], u[1], u[2])
         return ql.act(self.q, self.layout, s, eps, u[0], u[1], u[2])
 
     def values(self, s: np.ndarray) -> np.ndarray:
         """(B, N) V(s) = max_a Q[s, a]."""
+        if self.sparse is not None:
+            return ql.sparse_q_rows(self.sparse, self.layout, s).max(axis=-1).astype(np.float32)
         return ql.state_values(self.q, self.layout, s)
+
+    # ---- the tables as a whole (checkpoints, digests) ----------------------------------------------------------
+    def table_arrays(self) -> dict[str, np.ndarray]:
+        """The tables as named arrays: `q` (dense) or `keys`, `ids`, `rows` (sparse)."""
+        return {"q": self.q} if self.sparse is None else self.sparse.arrays()
+
+    def load_tables(self, arrays: dict[str, np.ndarray]) -> None:
+        """Back to tables saved by table_arrays (CheckpointError-free: the caller checked the names)."""
+        if self.sparse is None:
+            self.q[...] = arrays["q"]
+        else:
+            self.sparse.load(arrays)
+
+    def reset_tables(self) -> None:
+        """All entries back to zero."""
+        if self.sparse is None:
+            self.q[...] = 0.0
+        else:
+            self.sparse = ql.SparseRows(self.layout.a_max)
+
+    def table_shapes(self) -> dict[str, tuple[int, ...]]:
+        """Shapes a saved dense table must have (a sparse one has no fixed shape)."""
+        return {"q": self.q.shape} if self.sparse is None else {}
+
+    def table_sha256(self) -> str:
+        """Digest of the tables: of the dense bytes, or of the written rows in key order (sparse)."""
+        if self.sparse is None:
+            return hashlib.sha256(self.q.tobytes()).hexdigest()
+        a = self.sparse.arrays()
+        return hashlib.sha256(a["keys"].tobytes() + a["rows"][a["ids"]].tobytes()).hexdigest()
+
+    def dense_tables(self) -> np.ndarray:
+        """(B, entries) float32 tables, sparse ones expanded (for digests and tests of small grids)."""
+        if self.sparse is None:
+            return self.q
+        q = ql.new_tables(self.layout, self.trials.size)
+        a = self.sparse.arrays()
+        run, state = np.divmod(a["keys"], self.layout.states_total)
+        node = np.searchsorted(self.layout.state_offset, state, side="right") - 1
+        s_local = state - self.layout.state_offset[node]
+        for k in range(a["keys"].size):  # fine for the tables a test expands
+            i = node[k]
+            lo = self.layout.offset[i] + s_local[k] * self.layout.n_actions[i]
+            q[run[k], lo : lo + self.layout.n_actions[i]] = a["rows"][a["ids"][k], : self.layout.n_actions[i]]
+        return q
 
     def learn(self, tick: int, s: np.ndarray, a: np.ndarray, reward_term: np.ndarray,
               value_term: np.ndarray) -> None:
@@ -69,4 +140,7 @@ class TabularAgents:
         if not self.timeline.learns(tick):
             return
         target = ql.td_target(reward_term, value_term, self.timeline.learning.gamma)
-        ql.update(self.q, self.layout, s, a, target, self.timeline.alpha(tick))
+        if self.sparse is not None:
+            ql.sparse_update(self.sparse, self.layout, s, a, target, self.timeline.alpha(tick))
+        else:
+            ql.update(self.q, self.layout, s, a, target, self.timeline.alpha(tick))

@@ -22,6 +22,8 @@ class TableLayout:
     a_max: int
     valid: np.ndarray  # (N, a_max) bool: the actions each node has
     action_offset: np.ndarray  # (N, a_max) column of each action, 0 where the node lacks it
+    state_offset: np.ndarray  # (N,) first row of each node among a run's states (sparse tables)
+    states_total: int  # states per run, over all nodes
 
 
 def table_layout(n_states: np.ndarray, n_actions: np.ndarray) -> TableLayout:
@@ -33,7 +35,9 @@ def table_layout(n_states: np.ndarray, n_actions: np.ndarray) -> TableLayout:
     a_max = int(n_actions.max())
     a = np.arange(a_max)
     valid = a < n_actions[:, None]
-    return TableLayout(n_states, n_actions, offset, int(sizes.sum()), a_max, valid, np.where(valid, a, 0))
+    state_offset = np.concatenate([[0], np.cumsum(n_states)[:-1]]).astype(np.int64)
+    return TableLayout(n_states, n_actions, offset, int(sizes.sum()), a_max, valid, np.where(valid, a, 0),
+                       state_offset, int(n_states.sum()))
 
 
 def new_tables(layout: TableLayout, n_runs: int) -> np.ndarray:
@@ -76,10 +80,7 @@ def act(q: np.ndarray, layout: TableLayout, s: np.ndarray, epsilon: float, u_exp
 
     A node explores when ``u_explore < epsilon`` and then takes action ``floor(u_action * A_i)``.
     """
-    rows = q_rows(q, layout, s)
-    a_greedy = greedy(rows, u_tie)
-    a_random = np.minimum((u_action * layout.n_actions).astype(np.int64), layout.n_actions - 1)
-    return np.where(u_explore < epsilon, a_random, a_greedy), rows.max(axis=-1).astype(np.float32)
+    return act_from_rows(q_rows(q, layout, s), layout, epsilon, u_explore, u_action, u_tie)
 
 
 def weighted_sum(w: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -89,6 +90,33 @@ def weighted_sum(w: np.ndarray, x: np.ndarray) -> np.ndarray:
     bit-identical to the batched engine.
     """
     prod = w * np.asarray(x, dtype=np.float64)[:, None, :]
+    return np.cumsum(prod, axis=-1)[..., -1]
+
+
+def sparse_weights(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weight matrices (B, N, N) as each row's nonzero columns (N, K) ascending, and their weights (B, N, K).
+
+    Rows with fewer than K columns are padded with column 0 at weight 0 (at the end: adding a zero
+    leaves the sum as it is).
+    """
+    nz = (w != 0).any(axis=0)  # (N, N) columns any run weighs
+    k = max(1, int(nz.sum(axis=1).max()))
+    idx = np.zeros((w.shape[1], k), dtype=np.int64)
+    for i, row in enumerate(nz):
+        cols = np.flatnonzero(row)
+        idx[i, : cols.size] = cols
+    w_k = np.take_along_axis(w, np.broadcast_to(idx, (w.shape[0], *idx.shape)), axis=-1)
+    pad = np.arange(k)[None, :] >= nz.sum(axis=1)[:, None]
+    w_k[:, pad] = 0.0
+    return idx, w_k
+
+
+def weighted_sum_sparse(idx: np.ndarray, w_k: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """weighted_sum over the nonzero weights only (sparse_weights), at O(B N K) instead of O(B N^2).
+
+    The same terms in the same ascending order, so the same sums (a zero may differ in sign).
+    """
+    prod = w_k * np.asarray(x, dtype=np.float64)[:, idx]
     return np.cumsum(prod, axis=-1)[..., -1]
 
 
@@ -104,3 +132,125 @@ def update(q: np.ndarray, layout: TableLayout, s: np.ndarray, a: np.ndarray, tar
     q_flat = q.reshape(-1)  # a view: q is C-contiguous
     q_sa = q_flat[flat].astype(np.float64)
     q_flat[flat] = ((1.0 - alpha) * q_sa + alpha * target).astype(np.float32)
+
+
+# ---- sparse tables: a row per (run, node, state) written so far ------------------------------------------------
+
+
+class SparseRows:
+    """Q rows stored only once written: an open-addressing hash of int64 keys to rows of a growing store.
+
+    A row never written reads as zeros, as a fresh dense table does, so learning is the same bit for
+    bit (tested against the dense tables); memory follows the states visited, not the states there are.
+    Lookups are vectorised linear probing: their cost follows the batch, not the rows stored.
+    """
+
+    _MUL = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing
+
+    def __init__(self, a_max: int, capacity: int = 1 << 12) -> None:
+        self.a_max = a_max
+        self._alloc_slots(capacity)
+        self.rows = np.zeros((0, a_max), dtype=np.float32)  # capacity grows by doubling
+        self.n = 0  # rows in use
+
+    def _alloc_slots(self, capacity: int) -> None:
+        self.bits = int(capacity).bit_length() - 1
+        self.slot_key = np.full(1 << self.bits, -1, dtype=np.int64)  # -1: empty (keys are >= 0)
+        self.slot_row = np.zeros(1 << self.bits, dtype=np.int64)
+
+    def _probe(self, keys: np.ndarray) -> np.ndarray:
+        """Slot of each key (1-d): where it is, or the first empty slot on its probe path."""
+        mask = (1 << self.bits) - 1
+        pos = ((keys.astype(np.uint64) * self._MUL) >> np.uint64(64 - self.bits)).astype(np.int64)
+        todo = np.arange(keys.size)
+        while todo.size:
+            at = self.slot_key[pos[todo]]
+            todo = todo[(at != keys[todo]) & (at != -1)]
+            pos[todo] = (pos[todo] + 1) & mask
+        return pos
+
+    def find(self, keys: np.ndarray) -> np.ndarray:
+        """Row of each key (any shape), -1 where none was written."""
+        flat = keys.reshape(-1)
+        pos = self._probe(flat)
+        return np.where(self.slot_key[pos] == flat, self.slot_row[pos], -1).reshape(keys.shape)
+
+    def read(self, keys: np.ndarray) -> np.ndarray:
+        """(*keys.shape, a_max) float32 rows of the keys, zeros where none was written."""
+        ids = self.find(keys)
+        out = np.zeros((*keys.shape, self.a_max), dtype=np.float32)
+        hit = ids >= 0
+        out[hit] = self.rows[ids[hit]]
+        return out
+
+    def _insert(self, keys: np.ndarray, ids: np.ndarray) -> None:
+        """Put new (absent, distinct) keys with their rows into the hash."""
+        while keys.size:
+            pos = self._probe(keys)
+            slot, first = np.unique(pos, return_index=True)  # of keys probing to one empty slot, the first wins
+            self.slot_key[slot], self.slot_row[slot] = keys[first], ids[first]
+            rest = np.ones(keys.size, dtype=bool)
+            rest[first] = False
+            keys, ids = keys[rest], ids[rest]
+
+    def write(self, keys: np.ndarray, col: np.ndarray, values: np.ndarray) -> None:
+        """rows[key][col] = value for each key (distinct within a call), allocating rows for new keys."""
+        keys, col, values = keys.reshape(-1), col.reshape(-1), values.reshape(-1)
+        ids = self.find(keys)
+        new = ids < 0
+        if new.any():
+            n_new = int(new.sum())
+            if self.n + n_new > self.rows.shape[0]:
+                grown = np.zeros((max(2 * self.rows.shape[0], self.n + n_new, 1024), self.a_max), dtype=np.float32)
+                grown[: self.n] = self.rows[: self.n]
+                self.rows = grown
+            if 2 * (self.n + n_new) > self.slot_key.size:  # keep the hash at most half full
+                old_k, old_r = self.slot_key, self.slot_row
+                used = old_k >= 0
+                self._alloc_slots(1 << max(self.bits + 1, (4 * (self.n + n_new)).bit_length()))
+                self._insert(old_k[used], old_r[used])
+            new_ids = np.arange(self.n, self.n + n_new, dtype=np.int64)
+            self._insert(keys[new], new_ids)
+            self.n += n_new
+            ids[new] = new_ids
+        self.rows[ids, col] = values
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """What a checkpoint keeps: the keys in ascending order, their rows' ids and the rows in use."""
+        used = self.slot_key >= 0
+        keys, ids = self.slot_key[used], self.slot_row[used]
+        order = np.argsort(keys)
+        return {"keys": keys[order], "ids": ids[order], "rows": self.rows[: self.n]}
+
+    def load(self, arrays: dict[str, np.ndarray]) -> None:
+        """Back to the state of `arrays()` (a checkpoint)."""
+        keys, ids = arrays["keys"].astype(np.int64), arrays["ids"].astype(np.int64)
+        self.rows, self.n = arrays["rows"].astype(np.float32).copy(), int(arrays["rows"].shape[0])
+        self._alloc_slots(1 << max(12, (4 * max(self.n, 1)).bit_length()))
+        self._insert(keys, ids)
+
+
+def row_keys(layout: TableLayout, s: np.ndarray) -> np.ndarray:
+    """(B, N) key of each run's node's state row: run * states_total + state_offset + s."""
+    return (np.arange(s.shape[0], dtype=np.int64) * layout.states_total)[:, None] + layout.state_offset + s
+
+
+def sparse_q_rows(store: SparseRows, layout: TableLayout, s: np.ndarray) -> np.ndarray:
+    """(B, N, A_max) Q values of states s (B, N) from sparse rows; actions a node does not have are -inf."""
+    return np.where(layout.valid, store.read(row_keys(layout, s)), -np.inf)
+
+
+def act_from_rows(rows: np.ndarray, layout: TableLayout, epsilon: float, u_explore: np.ndarray,
+                  u_action: np.ndarray, u_tie: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """act() on rows already gathered (dense or sparse)."""
+    a_greedy = greedy(rows, u_tie)
+    a_random = np.minimum((u_action * layout.n_actions).astype(np.int64), layout.n_actions - 1)
+    return np.where(u_explore < epsilon, a_random, a_greedy), rows.max(axis=-1).astype(np.float32)
+
+
+def sparse_update(store: SparseRows, layout: TableLayout, s: np.ndarray, a: np.ndarray, target: np.ndarray,
+                  alpha: float) -> None:
+    """update() on sparse rows, with the dense update's arithmetic."""
+    keys = row_keys(layout, s)
+    q_sa = np.take_along_axis(store.read(keys), a[..., None], axis=-1)[..., 0].astype(np.float64)
+    store.write(keys, a, ((1.0 - alpha) * q_sa + alpha * target).astype(np.float32))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import math
 import time
 
@@ -67,21 +66,21 @@ class Node(Role):
         self.a_prev: np.ndarray | None = None
         self.restored_tick: int | None = None
         # Exact recovery restores at the orchestrator's rollback instead, from a snapshot every process holds.
-        got = None if self.exact else self.ckpt.load(shapes={"q": self.agents.q.shape})
+        got = None if self.exact else self.ckpt.load(shapes=self.agents.table_shapes())
         if got is not None:
-            self.agents.q[...] = got[0]["q"]
+            self.agents.load_tables(got[0])
             self.restored_tick = int(got[1]["tick"])
             self.updates = int(got[1].get("updates", 0))
 
     def save_checkpoint(self) -> None:
         """Write the table atomically (exact recovery keeps only its snapshots)."""
         if not self.exact:
-            self.ckpt.save({"q": self.agents.q}, tick=-1 if self.t is None else self.t, updates=self.updates)
+            self.ckpt.save(self.agents.table_arrays(), tick=-1 if self.t is None else self.t, updates=self.updates)
 
     def _save_snapshot(self) -> None:
         """Snapshot of tick boundary self.t: the table and the transition the next update is of."""
         none = self.s_prev is None
-        self.ckpt.save_snapshot(self.t, {"q": self.agents.q,
+        self.ckpt.save_snapshot(self.t, {**self.agents.table_arrays(),
                                          "s_prev": np.zeros((1, 1), np.int64) if none else self.s_prev,
                                          "a_prev": np.zeros((1, 1), np.int64) if none else self.a_prev},
                                 no_prev=none, updates=self.updates)
@@ -89,12 +88,12 @@ class Node(Role):
     def rollback_to(self, tick: int) -> None:
         """Back to snapshot `tick` (0: a fresh table): the observation of `tick` is the next acted on."""
         if tick == 0:
-            self.agents.q[...] = 0.0
+            self.agents.reset_tables()
             self.s_prev = self.a_prev = None
             self.updates = 0
         else:
-            a, meta = self.ckpt.load_snapshot(tick, shapes={"q": self.agents.q.shape})
-            self.agents.q[...] = a["q"]
+            a, meta = self.ckpt.load_snapshot(tick, shapes=self.agents.table_shapes())
+            self.agents.load_tables(a)
             self.s_prev, self.a_prev = (None, None) if meta["no_prev"] else (a["s_prev"], a["a_prev"])
             self.updates = int(meta["updates"])
         self.t = tick
@@ -106,8 +105,8 @@ class Node(Role):
         self.svc.log(tick, "restore", checkpoint_tick=tick, updates=self.updates, q_sha256=self.q_sha256())
 
     def q_sha256(self) -> str:
-        """Digest of this node's table (float32 bytes, state-major)."""
-        return hashlib.sha256(self.agents.q.tobytes()).hexdigest()
+        """Digest of this node's table (float32 bytes, state-major; sparse: its written rows)."""
+        return self.agents.table_sha256()
 
     # ---- inbox ---------------------------------------------------------------------------------
     def _in_window(self, tick: int) -> bool:

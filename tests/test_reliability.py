@@ -41,6 +41,7 @@ from tests.helpers import (
     nested,
     pid_of,
     publish_forgeries,
+    read_events,
     read_pids,
     read_summary,
     start_up,
@@ -270,6 +271,26 @@ def test_a_role_process_ends_even_with_a_non_daemon_thread_left(tmp_path):
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert p.returncode == 2, p.stderr
     assert "dvf node: error:" in p.stderr and "D9" in p.stderr
+
+
+@pytest.mark.distributed
+@pytest.mark.timeout(240)
+def test_a_second_instance_of_a_running_node_is_refused_and_the_run_is_unharmed(tmp_path):
+    """Finding 6 on a whole grid: a second D0 started beside the running one refuses in one line; nothing mixes."""
+    learn, evals = 3000, 500
+    up = start_up(tmp_path, "--grid", "B", "--learn-steps", str(learn), "--eval-steps", str(evals))
+    try:
+        assert started(tmp_path, tick=200)
+        twin = subprocess.run(pid_of(tmp_path, "D0")["argv"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert up.wait(timeout=180) == 0
+    finally:
+        stop_group(up)
+    assert twin.returncode == 2, twin.stderr
+    assert "dvf node: error: node D0 already runs in run B-dvf-s0-t0" in twin.stderr
+    assert len(twin.stderr.strip().splitlines()) == 1
+    summary = read_summary(tmp_path)
+    assert summary["runs"][0]["cost_series_sha256"] == engine_sha256("B", "dvf", steps_cfg(learn, evals))
+    assert any(e["event"] == "duplicate" and e["who"] == "node/D0" for e in read_events(tmp_path))
 
 
 # ---- 7, 8: dvf up checkpoints by default, shows a failed child's error and never ends in a traceback --------

@@ -1,0 +1,182 @@
+"""How the engine and a distributed run grow with the grid, on generated radial feeders (`dvf gen --family tree`).
+
+Usage: python bench/scale.py [--engine 4,16,64,256] [--batch 40] [--engine-ticks 300]
+                             [--distributed 16,32] [--topology both] [--ticks 1500] [--out runs/scale]
+
+Engine: run-ticks/s of a batch of runs, its cost per run-tick and per line, and the peak memory of
+the process (each size in its own process). Distributed: `dvf up` of the same grids, from launch to
+the first tick, ticks/s, tick p50/p99, the resident memory of each process mid-run, and messages
+published per tick; with --topology both, a peer mesh and clients of a router, back to back.
+Prints a table and writes scale.png (both against the number of distributors).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def grid_file(out: Path, n: int) -> Path:
+    """A generated radial feeder of n distributors (written once)."""
+    from plant.generate import GridSpec, generate
+
+    path = out / f"tree{n}.toml"
+    if not path.exists():
+        path.write_text(generate(GridSpec(family="tree", distributors=n, branching=3, seed=0), restarts=0)[0])
+    return path
+
+
+def engine_point(grid: str, batch: int, ticks: int) -> dict:
+    """One size, measured in this process (called in a child): run-ticks/s and peak memory."""
+    from dvf.config import ExperimentConfig, ProtocolConfig
+    from engine.local import LocalEngine, RunSpec
+    from plant.grid import load_grid
+
+    g = load_grid(grid)
+    cfg = ExperimentConfig(protocol=ProtocolConfig(learn_steps=ticks, eval_steps=0))
+    e = LocalEngine(g, cfg, [RunSpec("dvf", t) for t in range(batch)])
+    t0 = time.perf_counter()
+    e.run()
+    wall = time.perf_counter() - t0
+    return {"n": g.n_dist, "lines": g.n_lines, "run_ticks_per_s": batch * ticks / wall,
+            "us_per_run_tick": 1e6 * wall / (batch * ticks),
+            "us_per_run_tick_line": 1e6 * wall / (batch * ticks * g.n_lines),
+            "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def rss_mib(pid: int) -> float | None:
+    """Resident memory of a process now, MiB (None if it is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
+
+
+def distributed_point(grid: Path, topology: str, ticks: int, out: Path) -> dict:
+    """One `dvf up`: launch to first tick, ticks/s, tick percentiles, per-process RSS mid-run."""
+    from plant.grid import load_grid
+
+    g = load_grid(grid)
+    run = out / f"up-{g.n_dist}-{topology}"
+    t0 = time.time()
+    p = subprocess.Popen([sys.executable, "-m", "apps.cli", "up", "--grid", str(grid), "--learn-steps", str(ticks),
+                          "--eval-steps", "0", "--topology", topology, "--start-timeout", "120", "--out", str(run)],
+                         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    first, rss = None, []
+    deadline = time.monotonic() + 900
+    while p.poll() is None and time.monotonic() < deadline:
+        ev = run / "events.jsonl"
+        if first is None and ev.exists():
+            for line in ev.read_text().splitlines():
+                if '"event": "cost"' in line:
+                    first = json.loads(line)["time"] - t0
+                    break
+        if first is not None and not rss and (run / "pids.json").exists():
+            time.sleep(1.0)  # mid-run
+            rows = json.loads((run / "pids.json").read_text())
+            rss = [(r["role"], rss_mib(r["pid"])) for r in rows]
+        time.sleep(0.2)
+    if p.poll() is None:
+        p.kill()
+    err = p.communicate()[1]
+    if p.returncode != 0:
+        raise SystemExit(f"dvf up of {grid} ({topology}) failed: {err.strip().splitlines()[-1:]}")
+    summary = json.loads((run / "summary.json").read_text())
+    nodes = [m for role, m in rss if role == "node" and m is not None]
+    degree_sum = sum(len(x) for x in g.neighbours)
+    return {"n": g.n_dist, "topology": topology, "startup_s": first, "ticks_per_s": summary["ticks_per_second"],
+            "p50_us": summary["tick_us"]["p50"], "p99_us": summary["tick_us"]["p99"],
+            "node_rss_mib_max": max(nodes) if nodes else None, "node_rss_mib_median": float(np.median(nodes))
+            if nodes else None, "plant_rss_mib": next((m for role, m in rss if role == "plant"), None),
+            # per tick: an obs to each node, a request and a value from each node; deliveries count each
+            # neighbour that receives a value
+            "messages_per_tick": 3 * g.n_dist, "deliveries_per_tick": 2 * g.n_dist + degree_sum}
+
+
+def plot(engine: list[dict], dist: list[dict], path: Path) -> None:
+    """Engine cost per run-tick and distributed ticks/s against distributors."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    if engine:
+        n = [e["n"] for e in engine]
+        ax[0].loglog(n, [e["us_per_run_tick"] for e in engine], "o-", label="engine")
+        ax[0].loglog(n, [engine[0]["us_per_run_tick"] * k / n[0] for k in n], "--", color="grey", label="linear")
+        ax[0].set(xlabel="distributors", ylabel="us per run-tick", title="in-process engine")
+        ax[0].legend()
+    for topo in sorted({d["topology"] for d in dist}):
+        pts = [d for d in dist if d["topology"] == topo]
+        ax[1].plot([d["n"] for d in pts], [d["ticks_per_s"] for d in pts], "o-", label=topo)
+    ax[1].set(xlabel="distributors", ylabel="ticks/s", title="dvf up (one process per distributor)")
+    if dist:
+        ax[1].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--engine", default="4,16,64,256", help="engine grid sizes (distributors), '' for none")
+    ap.add_argument("--batch", type=int, default=40)
+    ap.add_argument("--engine-ticks", dest="engine_ticks", type=int, default=300)
+    ap.add_argument("--distributed", default="16,32", help="dvf up grid sizes, '' for none")
+    ap.add_argument("--topology", default="both", choices=("both", "mesh", "router", "auto"))
+    ap.add_argument("--ticks", type=int, default=1500, help="ticks of each dvf up")
+    ap.add_argument("--out", default="runs/scale")
+    ap.add_argument("--_engine-point", dest="engine_point", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.engine_point:
+        print(json.dumps(engine_point(args.engine_point, args.batch, args.engine_ticks)))
+        return 0
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    sizes = [int(x) for x in args.engine.split(",") if x]
+    engine = []
+    for n in sizes:
+        path = grid_file(out, n)
+        res = subprocess.run([sys.executable, "-m", "bench.scale", "--_engine-point", str(path),
+                              "--batch", str(args.batch), "--engine-ticks", str(args.engine_ticks)], cwd=ROOT,
+                             capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+        if res.returncode != 0:  # a grid whose tables do not fit, say: report it and go on
+            print(f"engine  {n:>4} distributors: {res.stderr.strip().splitlines()[-1]}", flush=True)
+            continue
+        engine.append(json.loads(res.stdout))
+        e = engine[-1]
+        print(f"engine  {e['n']:>4} distributors {e['lines']:>4} lines: {e['run_ticks_per_s']:>9,.0f} run-ticks/s "
+              f"(batch {args.batch}), {e['us_per_run_tick']:8.1f} us per run-tick, "
+              f"{e['us_per_run_tick_line']:.3f} us per run-tick and line, peak {e['peak_mib']:,.0f} MiB", flush=True)
+    dist = []
+    topologies = ("mesh", "router") if args.topology == "both" else (args.topology,)
+    for n in [int(x) for x in args.distributed.split(",") if x]:
+        for topo in topologies:
+            d = distributed_point(grid_file(out, n), topo, args.ticks, out)
+            dist.append(d)
+            print(f"dvf up  {d['n']:>4} distributors, {topo:>6}: first tick {d['startup_s']:.1f} s after launch, "
+                  f"{d['ticks_per_s']} ticks/s, tick p50 {d['p50_us']:.0f} us p99 {d['p99_us']:.0f} us, node RSS "
+                  f"median {d['node_rss_mib_median']:.0f} max {d['node_rss_mib_max']:.0f} MiB, plant "
+                  f"{d['plant_rss_mib']:.0f} MiB, {d['messages_per_tick']} messages ({d['deliveries_per_tick']} "
+                  f"deliveries) per tick", flush=True)
+    (out / "scale.json").write_text(json.dumps({"engine": engine, "distributed": dist}, indent=1))
+    plot(engine, dist, out / "scale.png")
+    print(f"wrote {out / 'scale.json'} and {out / 'scale.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
