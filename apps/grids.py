@@ -1,4 +1,4 @@
-"""`dvf grid`, `dvf oracle`, `dvf solve` and `dvf gen`: look at a grid, its best setting and voltages, or make one."""
+"""The grid commands: `dvf grid`, `oracle`, `solve` look at a grid; `dvf gen` and `dvf import` make one."""
 
 from __future__ import annotations
 
@@ -124,6 +124,35 @@ def cmd_gen(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_import(args: argparse.Namespace) -> int:
+    """Write a real feeder from pandapower's networks as a grid (the optional extra `grids`)."""
+    from pathlib import Path
+
+    from plant import feeders, generate
+    from plant.grid import grid_from_dict
+
+    try:
+        import pandapower.networks as pn
+    except ImportError:
+        raise UsageError("dvf import needs pandapower: pip install '.[grids]' (or pip install pandapower)") from None
+    make = getattr(pn, args.network, None)
+    if not callable(make) or args.network.startswith("_"):
+        raise UsageError(f"pandapower.networks has no network {args.network!r}; try case33bw")
+    f = feeders.from_pandapower(make(), args.name or args.network)
+    doc = feeders.feeder_doc(f, args.v_des_pu)
+    g = grid_from_dict(doc)
+    b = generate.baselines(g, restarts=args.restarts)
+    text = generate.to_toml(doc, [*feeders.header(f, args.v_des_pu), "", *generate.baseline_lines(g, b)])
+    out = Path(args.out or f"{g.name}.toml")
+    try:
+        out.write_text(text)
+    except OSError as e:
+        raise UsageError(f"cannot write {out} ({e.strerror or e}); give --out a writable path") from None
+    print(f"wrote {out}: grid {g.name}, {g.n_dist} distributors, {g.n_city} cities, {g.n_lines} lines; cost per "
+          f"step: all-minimum {b.all_min:.3f}, greedy {b.greedy:.1f}, random {b.random_mean:.1f}")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the grid commands."""
     p = sub.add_parser("oracle", help="best static setting of a grid and the cost of random ones")
@@ -160,3 +189,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--restarts", type=int, help="oracle restarts for the header (default: by size)")
     p.add_argument("--out", help="file to write, - for standard output (default NAME.toml)")
     p.set_defaults(func=cmd_gen)
+
+    p = sub.add_parser("import", help="a real feeder from pandapower's networks as a grid (pip install '.[grids]')")
+    p.add_argument("--network", default="case33bw", help="a function of pandapower.networks (default case33bw)")
+    p.add_argument("--v-des-pu", dest="v_des_pu", type=float, default=0.95,
+                   help="the voltage every city wants, as a fraction of nominal (default 0.95)")
+    p.add_argument("--name", help="grid name (default: the network's)")
+    p.add_argument("--restarts", type=int, help="oracle restarts for the header (default: by size)")
+    p.add_argument("--out", help="file to write (default NAME.toml)")
+    p.set_defaults(func=cmd_import)

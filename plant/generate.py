@@ -253,7 +253,8 @@ def to_toml(doc: dict, header: list[str]) -> str:
         if isinstance(v, list):
             return "[" + ", ".join(val(x) for x in v) + "]"
         if isinstance(v, float):
-            return repr(round(v, 6))
+            text = f"{v:.12g}"  # twelve significant digits: small resistances keep their precision
+            return text if any(c in text for c in ".en") else text + ".0"
         return str(v)
 
     out = [f"# {h}".rstrip() for h in header] + ["", f"name = {val(doc['name'])}",
@@ -265,13 +266,28 @@ def to_toml(doc: dict, header: list[str]) -> str:
     return "\n".join(out) + "\n"
 
 
+def baseline_lines(g: Grid, b: Baselines) -> list[str]:
+    """The header lines of a grid's baselines and table sizes (generated and imported grids)."""
+    sizes = ", ".join(f"{d} {s}x{a}" for d, s, a in zip(g.distributors, g.n_states.tolist(), g.n_actions.tolist(),
+                                                         strict=True))
+    bound = "" if b.method == "exhaustive" else " (a bound: no better setting was found)"
+    best = (f"  best setting ({b.method})  {b.best:.3f}{bound}" if math.isfinite(b.best)
+            else f"  best setting: not searched ({g.n_lines} lines; `dvf oracle` gives a bound)")
+    return [
+        "Measured with plant.oracle:",
+        f"  every resistor at minimum        {b.all_min:.3f} per step",
+        best,
+        f"  greedy (P0's distributor's lines to the rest at level {GREEDY_LEVEL})  {b.greedy:.3f}",
+        f"  random settings, mean            {b.random_mean:.3f} (sd {b.random_std:.1f})",
+        f"Q tables (states x actions): {sizes}; table_entries {g.table_entries}.",
+    ]
+
+
 def generate(spec: GridSpec, name: str | None = None, restarts: int | None = None) -> tuple[str, Grid, Baselines]:
     """The grid file's text, its Grid and its baselines; deterministic from the spec."""
     doc = set_scarcity(generate_doc(spec, name), spec)
     g = grid_from_dict(doc)
     b = baselines(g, restarts=restarts)
-    sizes = ", ".join(f"{d} {s}x{a}" for d, s, a in zip(g.distributors, g.n_states.tolist(), g.n_actions.tolist(),
-                                                         strict=True))
     header = [
         f"Grid {g.name}: {doc['description']}.",
         f"{g.n_dist} distributors, {g.n_city} cities, {g.n_prov} providers, {g.n_lines} lines "
@@ -279,14 +295,6 @@ def generate(spec: GridSpec, name: str | None = None, restarts: int | None = Non
         f"Scarcity: the city nearest a provider lacks {SHORT_VOLT} V at all-minimum; the others want "
         f"{100 * MARGIN[0]:g}-{100 * MARGIN[1]:g} % less than they get there.",
         "",
-        "Measured with plant.oracle:",
-        f"  every resistor at minimum        {b.all_min:.3f} per step",
-        (f"  best setting ({b.method})  {b.best:.3f}" + ("" if b.method == "exhaustive" else " (a bound: no better "
-                                                         "setting was found)")) if math.isfinite(b.best) else
-        f"  best setting: not searched ({g.n_lines} lines; `dvf oracle` gives a bound)",
-        f"  greedy (P0's distributor's lines to the rest at level {GREEDY_LEVEL})  {b.greedy:.3f}",
-        f"  random settings, mean            {b.random_mean:.3f} (sd {b.random_std:.1f})",
-        f"Q tables (states x actions): {sizes}; table_entries {g.table_entries}.",
+        *baseline_lines(g, b),
     ]
     return to_toml(doc, header), g, b
-

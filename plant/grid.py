@@ -66,6 +66,7 @@ class Grid:
     line_a: np.ndarray  # (L,) bus index, always a distributor
     line_b: np.ndarray  # (L,) bus index of the other end
     line_level: np.ndarray  # (L,) default resistor level from the file (0 where unset)
+    line_r0_ohm: np.ndarray  # (L,) ohm, each line's lowest resistor value ([physics] r0_ohm where unset)
     positions: dict[str, tuple[float, float]] = field(default_factory=dict)
     source: str = "<memory>"  # where the grid was read from
     sha256: str = ""  # SHA-256 of the file's bytes ("" for a grid built in memory)
@@ -184,8 +185,8 @@ class Grid:
         return sum(int(s) * int(a) for s, a in zip(self.n_states, self.n_actions, strict=True))
 
     def resistance_ohm(self, level: np.ndarray) -> np.ndarray:
-        """Resistance of resistor levels, ohm."""
-        return self.physics.r0_ohm * np.exp2(np.asarray(level, dtype=np.float64))
+        """Resistance of each line at resistor levels (L,) or (B, L), ohm."""
+        return self.line_r0_ohm * np.exp2(np.asarray(level, dtype=np.float64))
 
 
 def _kind_of_bus(bus: int, n_dist: int, n_city: int) -> int:
@@ -203,7 +204,7 @@ _ENTRY_KEYS = {
     "providers": {"id": str, "volt": float, "xy": list},
     "cities": {"id": str, "v_des_volt": float, "r_load_ohm": float, "xy": list},
     "distributors": {"id": str, "xy": list},
-    "lines": {"id": int, "a": str, "b": str, "level": int},
+    "lines": {"id": int, "a": str, "b": str, "level": int, "r0_ohm": float},
 }
 _REQUIRED = {"providers": ("id",), "cities": ("id", "v_des_volt"), "distributors": ("id",),
              "lines": ("id", "a", "b")}
@@ -225,6 +226,9 @@ def resolve_grid_path(grid: str | os.PathLike) -> Path:
         raise GridError(f"unknown grid {str(grid)!r}; choose one of {', '.join(available_grids())} "
                         f"or give a path to a .toml grid file")
     return cand
+
+
+PAPER_GRIDS = ("A", "B", "C", "D")  # the paper's grids, as reconstructed (docs/model.md section 10)
 
 
 def available_grids() -> list[str]:
@@ -372,6 +376,8 @@ def _parse_lines(src: str, lines: list[dict], kinds: dict[str, str], bus_of: dic
         lv = e.get("level", 0)
         if not 0 <= lv < n_levels:
             raise GridError(f"{src}: {where}: resistor level {lv} out of range; use 0..{n_levels - 1}")
+        if not e.get("r0_ohm", 1.0) > 0:
+            raise GridError(f"{src}: {where}: 'r0_ohm' must be > 0 (the line's lowest resistor value)")
         line_a.append(a)
         line_b.append(b)
         level.append(lv)
@@ -431,6 +437,7 @@ def grid_from_dict(doc: dict, source: str = "<memory>", sha256: str = "") -> Gri
         line_a=np.array(line_a, dtype=np.int64),
         line_b=np.array(line_b, dtype=np.int64),
         line_level=np.array(level, dtype=np.int64),
+        line_r0_ohm=np.array([e.get("r0_ohm", physics.r0_ohm) for e in lines], dtype=np.float64),
         positions={e["id"]: (float(e["xy"][0]), float(e["xy"][1]))
                    for sect in _NODE_SECTIONS for e in entries[sect] if "xy" in e},
         source=source,

@@ -35,7 +35,8 @@ class Circuit:
     city_ratio: np.ndarray  # (C, n_levels) V_city / V_distributor, per level of the line
     line_a: np.ndarray  # (L,) bus
     line_b: np.ndarray  # (L,) bus
-    level_s: np.ndarray  # (n_levels,) S, conductance of each resistor level, 1 / (r0 * 2**k)
+    line_level_s: np.ndarray  # (L, n_levels) S, conductance of each line at each level, 1 / (r0_line * 2**k)
+    line_index: np.ndarray  # (L,) 0..L-1, to pick each line's own conductance of a level
     city_load_s: np.ndarray  # (C,) S
     tree: TreePlan | None = None  # the radial solve's plan, where it is used (see solve)
 
@@ -90,7 +91,7 @@ def tree_plan(grid: Grid) -> TreePlan | None:
 def circuit(grid: Grid) -> Circuit:
     """Precompute the assembly index arrays of a grid."""
     n, n_u, n_lines = grid.n_dist, grid.n_unknown, grid.n_lines
-    level_s = (1.0 / grid.physics.r0_ohm) * np.exp2(-np.arange(grid.physics.n_levels, dtype=np.float64))
+    line_level_s = (1.0 / grid.line_r0_ohm[:, None]) * np.exp2(-np.arange(grid.physics.n_levels, dtype=np.float64))
     load_s = 1.0 / grid.city_r_load_ohm
     inc: list[list[int]] = [[] for _ in range(n)]
     feed: list[list[tuple[int, float]]] = [[] for _ in range(n)]
@@ -115,7 +116,7 @@ def circuit(grid: Grid) -> Circuit:
         diag_lines[i, : len(inc[i])] = inc[i]
         for j, (li, volt) in enumerate(feed[i]):
             feed_lines[i, j], feed_volt[i, j] = li, volt
-    g_l = level_s[None, :]
+    g_l = line_level_s[city_line]  # (C, n_levels) each city's line
     return Circuit(
         n_dist=n,
         n_unknown=n_u,
@@ -134,7 +135,8 @@ def circuit(grid: Grid) -> Circuit:
         city_ratio=g_l / (g_l + load_s[:, None]),
         line_a=grid.line_a.copy(),
         line_b=grid.line_b.copy(),
-        level_s=level_s,
+        line_level_s=line_level_s,
+        line_index=np.arange(n_lines),
         city_load_s=load_s,
         tree=tree_plan(grid) if n >= TREE_SOLVE_MIN_DIST else None,
     )
@@ -142,7 +144,7 @@ def circuit(grid: Grid) -> Circuit:
 
 def line_conductance_s(c: Circuit, level: np.ndarray) -> np.ndarray:
     """(B, L) conductance in siemens of resistor levels (B, L): 1 / (r0 * 2**k)."""
-    return c.level_s[np.asarray(level)]
+    return c.line_level_s[c.line_index, np.asarray(level)]
 
 
 def assemble(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -166,7 +168,7 @@ def assemble_parts(c: Circuit, level: np.ndarray,
     n = c.n_dist
     g_pad = np.zeros((b_sz, n_lines + 1))  # column L is padding
     g = g_pad[:, :n_lines]
-    g[...] = c.level_s[level]
+    g[...] = c.line_level_s[c.line_index, level]
     if in_service is not None:
         g *= in_service  # an open line conducts nothing
     g_diag = g_pad.copy()

@@ -10,7 +10,7 @@ from dvf.config import ExperimentConfig, LearningConfig, ProtocolConfig, load_ex
 from dvf.ticks import Timeline
 from engine.local import LocalEngine, RunSpec
 from node_agent import qlearning as ql
-from plant.grid import available_grids, load_grid
+from plant.grid import PAPER_GRIDS, load_grid
 
 SHORT = ExperimentConfig(protocol=ProtocolConfig(learn_steps=900, eval_steps=300, episode_steps=300))
 
@@ -102,7 +102,7 @@ def test_memory_of_the_tables_is_bounded():
     cfg = load_experiment()
     specs = [RunSpec(a, t) for a in cfg.algorithms for t in range(cfg.protocol.trials)]
     assert len(specs) == 40
-    for name in available_grids():
+    for name in PAPER_GRIDS:
         tracemalloc.start()
         try:
             e = LocalEngine(load_grid(name), cfg, specs)

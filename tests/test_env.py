@@ -17,10 +17,10 @@ from node_agent.agent import TabularAgents  # noqa: E402
 from node_agent.weights import weight_matrices  # noqa: E402
 from plant import env as penv  # noqa: E402
 from plant import spaces  # noqa: E402
-from plant.grid import available_grids, load_grid  # noqa: E402
+from plant.grid import PAPER_GRIDS, load_grid  # noqa: E402
 from plant.sim import PlantSim  # noqa: E402
 
-GRIDS = available_grids()
+GRIDS = list(PAPER_GRIDS)
 # parallel_api_test passes an unknown reset option on purpose; our env warns about it.
 API_WARN = pytest.mark.filterwarnings("ignore:reset. ignoring unknown option")
 

@@ -2,12 +2,12 @@
 
 import pytest
 
-from plant.grid import GridError, available_grids, load_grid
+from plant.grid import PAPER_GRIDS, GridError, available_grids, load_grid
 from tests.helpers import CHAIN3
 
 
 def test_shipped_grids_load():
-    assert available_grids() == ["A", "B", "C", "D"]
+    assert available_grids() == [*PAPER_GRIDS, "case33bw"]
     for name in available_grids():
         g = load_grid(name)
         assert g.n_dist >= 2 and g.n_city >= 1

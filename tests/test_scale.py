@@ -1,0 +1,40 @@
+"""Large grids distributed: a process per distributor on the 33-bus feeder and on a 64-distributor generated feeder
+gives the engine's cost series bit for bit (clients of one router: `dvf up --topology auto`)."""
+
+from __future__ import annotations
+
+import subprocess
+
+import pytest
+
+from plant.generate import GridSpec, generate
+from tests.helpers import DVF, ROOT, engine_sha256, read_summary, steps_cfg
+
+pytestmark = [pytest.mark.slow, pytest.mark.distributed]
+
+
+def _up_equals_engine(grid: str, out, learn: int, evals: int) -> dict:
+    p = subprocess.run([*DVF, "up", "--grid", grid, "--learn-steps", str(learn), "--eval-steps", str(evals),
+                        "--start-timeout", "120", "--out", str(out)], cwd=ROOT, capture_output=True, text=True,
+                       timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    summary = read_summary(out)
+    assert summary["runs"][0]["cost_series_sha256"] == engine_sha256(grid, "dvf", steps_cfg(learn, evals))
+    assert summary["held_ticks"] == 0
+    return summary
+
+
+@pytest.mark.timeout(700)
+def test_the_33_bus_feeder_distributed_equals_the_engine(tmp_path):
+    s = _up_equals_engine("case33bw", tmp_path / "up", 400, 100)
+    assert len(s["nodes"]) == 32
+
+
+@pytest.mark.timeout(700)
+def test_a_64_distributor_feeder_distributed_equals_the_engine(tmp_path):
+    text, g, _ = generate(GridSpec(family="tree", distributors=64, branching=3, seed=0), restarts=0)
+    path = tmp_path / "tree64.toml"
+    path.write_text(text)
+    s = _up_equals_engine(str(path), tmp_path / "up", 400, 100)
+    assert len(s["nodes"]) == 64
+    assert (tmp_path / "up" / "logs" / "router-router.log").exists()  # auto chose the router topology
