@@ -222,8 +222,7 @@ class Orchestrator(Role):
             return False
         if not restored and not self.wait(lambda: not self.duplicate() and self.need <= set(self.ready),
                                           self.rc.start_timeout_s):
-            missing = sorted(self.need - set(self.ready))
-            raise OrchestratorError(f"still waiting for {', '.join(missing)} after {self.rc.start_timeout_s:g} s; "
+            raise OrchestratorError(f"still waiting for {self._missing()} after {self.rc.start_timeout_s:g} s; "
                                     f"start them with the same --run-id {keys.run} and --connect to this process")
         self.taking_costs = True
         if self.exact:
@@ -237,6 +236,20 @@ class Orchestrator(Role):
             self._ctl("start", self.granted)
             self.events.write("phase", phase=self.timeline.phase(0), tick=0)
         return True
+
+    def _missing(self) -> str:
+        """Who has not said ready, and how far each got: linked (its token is seen here) or not."""
+        missing = sorted(self.need - set(self.ready))
+        linked = [w for w in missing if self.svc.members.alive(w)]
+        unseen = [w for w in missing if w not in linked]
+        parts = []
+        if unseen:
+            parts.append(f"{', '.join(unseen[:12])}{' ...' if len(unseen) > 12 else ''} ({len(unseen)}: no token seen: "
+                         f"not started, still starting, or not linked to this process)")
+        if linked:
+            parts.append(f"{', '.join(linked[:12])}{' ...' if len(linked) > 12 else ''} ({len(linked)}: linked, not "
+                         f"ready: waiting for their own peers, or running another configuration)")
+        return "; ".join(parts)
 
     def _advance(self, bar) -> bool:
         """Take in the costs that arrived: grant more, log the phase, checkpoint; whether any tick completed."""

@@ -219,6 +219,20 @@ def test_recovery_commands_outside_exact_recovery_and_bad_snapshot_lists_are_ref
         run_config(recovery="sometimes")
 
 
+def test_a_start_that_times_out_says_how_far_each_missing_process_got(tmp_path):
+    rc = run_config()
+    orch = Orchestrator(offline("orchestrator", "orchestrator", rc), rc, tmp_path, progress=False)
+    try:
+        orch.ready = {"plant/plant": "i0", "node/D0": "i1"}
+        orch.svc.members.update(orch.keys.alive("node", "D2", "0" * 24), False)  # linked, never ready
+        text = orch._missing()
+    finally:
+        orch.events.close()
+    assert text == ("node/D1, node/D3 (2: no token seen: not started, still starting, or not linked to this "
+                    "process); node/D2 (1: linked, not ready: waiting for their own peers, or running another "
+                    "configuration)")
+
+
 # ---- 6: duplicates are refused ---------------------------------------------------------------------------
 
 
