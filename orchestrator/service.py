@@ -19,7 +19,8 @@ from dvf.transport import TransportConfig
 from plant.grid import load_grid
 
 WINDOW = 256  # ticks the plant may run ahead of the last cost the orchestrator has logged
-BYE_TIMEOUT_S = 5.0
+BYE_TIMEOUT_S = 5.0  # s for the byes of a small grid; each process adds BYE_PER_PROCESS_S (a big grid's end is busy)
+BYE_PER_PROCESS_S = 0.2
 RESEND_AFTER_S = 3.0  # s without progress before asking the plant to resend costs
 
 
@@ -308,7 +309,7 @@ class Orchestrator(Role):
         total, wall = self.timeline.total, self.wall_s
         self.taking_costs = False
         self._ctl("stop", total)
-        self.wait(lambda: len(self.byes) >= len(self.need), BYE_TIMEOUT_S)
+        self.wait(lambda: len(self.byes) >= len(self.need), BYE_TIMEOUT_S + BYE_PER_PROCESS_S * len(self.need))
         rec = record(self.grid.name, self.rc.algorithm, self.rc.trial, self.rc.experiment, self.costs)
         nodes = {w.split("/")[1]: d for w, d in self.byes.items() if w.startswith("node/")}
         bad = {w: d.get("bad", {}) for w, d in self.byes.items() if d.get("bad")}

@@ -45,7 +45,8 @@ def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
 class Lab:
     """Namespaces "<prefix>sw" (the bridge) and one per host, each host's eth0 on the bridge."""
 
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, hosts: dict[str, int] = HOSTS) -> None:
+        self.hosts = hosts
         self.prefix = f"dvf{os.getpid()}-"
         self.net = f"10.213.{os.getpid() % 200 + 20}"
         self.tmp = tmp
@@ -57,7 +58,7 @@ class Lab:
         return f"{self.prefix}{host.lower()}"
 
     def addr(self, host: str) -> str:
-        return f"{self.net}.{HOSTS[host]}"
+        return f"{self.net}.{self.hosts[host]}"
 
     def add_ns(self, name: str) -> None:
         _ip("netns", "add", name)
@@ -69,7 +70,7 @@ class Lab:
         self.add_ns(sw)
         _ip("-n", sw, "link", "add", "br0", "type", "bridge")
         _ip("-n", sw, "link", "set", "br0", "up")
-        for host in HOSTS:
+        for host in self.hosts:
             ns, port = self.ns(host), f"p-{host.lower()}"
             self.add_ns(ns)
             _ip("-n", ns, "link", "add", "eth0", "type", "veth", "peer", "name", port, "netns", sw)
@@ -109,8 +110,7 @@ class Lab:
             _ip("netns", "del", name, check=False)
 
 
-@pytest.fixture
-def lab(tmp_path):
+def _lab(tmp_path, hosts: dict[str, int]):
     if os.geteuid() != 0:
         pytest.skip("network namespaces need root (ip netns add)")
     if not Path(IP).exists():
@@ -120,7 +120,7 @@ def lab(tmp_path):
     if r.returncode != 0:
         pytest.skip(f"cannot create a network namespace here: {r.stderr.strip() or r.returncode}")
     _ip("netns", "del", probe, check=False)
-    lb = Lab(tmp_path)
+    lb = Lab(tmp_path, hosts)
     try:
         try:
             lb.build()
@@ -129,6 +129,20 @@ def lab(tmp_path):
         yield lb
     finally:
         lb.close()
+
+
+@pytest.fixture
+def lab(tmp_path):
+    yield from _lab(tmp_path, HOSTS)
+
+
+# Four "hosts" of 16 distributors each, the orchestrator and the plant on a fifth, a router on a sixth.
+FARM = {"router": 1, "ctl": 2, "h1": 10, "h2": 11, "h3": 12, "h4": 13}
+
+
+@pytest.fixture
+def farm(tmp_path):
+    yield from _lab(tmp_path, FARM)
 
 
 class Events:
@@ -270,3 +284,38 @@ def test_separate_hosts_kill_9_restart_and_link_cut(lab, tmp_path):
     print(f"D2 after the cut: {[e['event'] for e in d2_events][:10]}")
     summary = read_summary(out)
     assert summary["nodes"]["D2"]["updates"] > 0 and summary["nodes"]["D1"]["updates"] > 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_four_hosts_of_sixteen_distributors_as_clients_of_a_router(farm, tmp_path):
+    """64 distributors on four namespaced hosts, every process a client of one router: the engine's cost series."""
+    from plant.generate import GridSpec, generate
+    from tests.helpers import engine_sha256, steps_cfg
+
+    text, g, _ = generate(GridSpec(family="tree", distributors=64, branching=3, seed=0), restarts=0)
+    grid = tmp_path / "tree64.toml"
+    grid.write_text(text)
+    out = tmp_path / "out"
+    learn, evals = 200, 100
+    router_ep = f"tcp/{farm.addr('router')}:{PORT}"
+    client = ["--mode", "client", "--connect", router_ep, "--lease-ms", str(LEASE_MS), "--connect-timeout", "60"]
+    run = ["--grid", str(grid), "--learn-steps", str(learn), "--eval-steps", str(evals), "--run-id",
+           f"farm-{os.getpid()}", "--start-timeout", "180"]
+    t0 = time.monotonic()
+    farm.start("router", ["router", "--listen", router_ep], "router")
+    orch = farm.start("ctl", ["orchestrator", *run, *client, "--out", str(out), "--quiet"], "orch")
+    farm.start("ctl", ["plant", *run, *client], "plant")
+    for k, d in enumerate(g.distributors):
+        farm.start(f"h{k // 16 + 1}", ["node", "--id", d, *run, *client], d)
+    ev = Events(out / "events.jsonl")
+    first = ev.wait(_is("cost"), 240, procs=[orch])
+    assert first is not None, _tail(tmp_path)
+    started_s = time.monotonic() - t0
+    assert orch.wait(timeout=400) == 0, _tail(tmp_path)
+    summary = read_summary(out)
+    assert summary["runs"][0]["cost_series_sha256"] == engine_sha256(str(grid), "dvf", steps_cfg(learn, evals))
+    assert summary["held_ticks"] == 0
+    assert len(summary["nodes"]) == 64, sorted(set(g.distributors) - set(summary["nodes"]))  # every bye came
+    print(f"4 hosts x 16 distributors through a router: first tick {started_s:.1f} s after the first launch, "
+          f"{summary['ticks_per_second']} ticks/s, tick p50 {summary['tick_us']['p50'] / 1000:.1f} ms")
