@@ -24,7 +24,7 @@ test-fast: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q -m "not distributed and not slow"
 
-# The tests marked slow (docker-compose grids: about 5 min); CI runs them after `make test`.
+# The tests marked slow (docker-compose grids, large grids, namespaces: about 8 min, plus zenohd's first build); CI runs them after `make test`.
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
