@@ -94,15 +94,14 @@ def plot_costs(path: Path, grid: str, curves: np.ndarray, labels: list[str], str
 
 def draw_grid(path: Path, grid: Grid) -> Path:
     """Fig. 2-like drawing of a grid from its file: providers, distributors, cities, line ids."""
+    from plant.generate import grid_layout
+
     plt = _plt()
-    pos = dict(grid.positions)
     names = grid.bus_names
-    missing = [n for n in names if n not in pos]
-    if missing:  # fall back to a circle for nodes without xy
-        for k, n in enumerate(missing):
-            ang = 2 * np.pi * k / len(missing)
-            pos[n] = (np.cos(ang) * 3, np.sin(ang) * 3)
-    fig, ax = plt.subplots(figsize=(6.4, 4.8))
+    # The file's positions where it has them all; else a tree layout (generated and imported feeders).
+    pos = dict(grid.positions) if all(n in grid.positions for n in names) else grid_layout(grid)
+    big = len(names) > 40
+    fig, ax = plt.subplots(figsize=(12.8, 9.6) if big else (6.4, 4.8))
     for li, (a, b) in enumerate(zip(grid.line_a, grid.line_b, strict=True)):
         (x0, y0), (x1, y1) = pos[names[a]], pos[names[b]]
         ax.plot([x0, x1], [y0, y1], "-", color="0.4", zorder=1)
@@ -114,13 +113,15 @@ def draw_grid(path: Path, grid: Grid) -> Path:
         kind = "D" if i < grid.n_dist else ("C" if i < grid.n_unknown else "P")
         m, col, size = style[kind]
         x, y = pos[n]
-        ax.scatter([x], [y], marker=m, s=size, c=col, edgecolors="k", zorder=2)
+        ax.scatter([x], [y], marker=m, s=size / 2 if big else size, c=col, edgecolors="k", zorder=2)
         label = n
         if kind == "C":
-            label += f"\n{grid.city_v_des_volt[i - grid.n_dist]:g} V"
+            label += f" {grid.city_v_des_volt[i - grid.n_dist]:g} V"
         elif kind == "P":
-            label += f"\n{grid.provider_volt[i - grid.n_unknown]:g} V"
-        ax.text(x, y, label, fontsize=7, ha="center", va="center", zorder=3)
+            label += f" {grid.provider_volt[i - grid.n_unknown]:g} V"
+        # Beside the symbol, never on it.
+        ax.annotate(label, (x, y), xytext=(7, 5), textcoords="offset points", fontsize=6 if big else 7,
+                    ha="left", va="bottom", zorder=3, bbox={"fc": "white", "ec": "none", "alpha": 0.7, "pad": 0.3})
     ax.set_title(f"Grid {grid.name}: {grid.n_dist} distributors (circles), {grid.n_city} cities (squares), "
                  f"{grid.n_prov} providers (triangles)", fontsize=8)
     ax.set_aspect("equal", adjustable="datalim")

@@ -77,17 +77,15 @@ def feeder_doc(f: Feeder, v_des_pu: float = 0.95) -> dict:
     cities = []
     for b in sorted(p_bus):
         cities.append({"id": f"C{b}", "v_des_volt": _r(v_des_pu * NOMINAL_VOLT), "r_load_ohm": _r(scale * r_load[b]),
-                       **({"xy": _xy(f.xy[b], 0.15)} if b in f.xy else {})})
+                       })
         lines.append({"id": lid, "a": name[b], "b": f"C{b}", "r0_ohm": _r(CITY_LINE_SHARE * scale * r_load[b])})
         lid += 1
-    prov_xy = f.xy.get(ext_bus)
     return {
         "name": f.name,
         "description": f"imported: {f.name}, {f.vn_kv:g} kV, {len(f.buses)} buses, {len(f.lines)} lines in service, "
                        f"{len(p_bus)} loaded buses; resistive model, cities want {v_des_pu:g} pu",
-        "providers": [{"id": "P0", "volt": _r(vm_pu * NOMINAL_VOLT),
-                       **({"xy": _xy(prov_xy, -0.3)} if prov_xy else {})}],
-        "distributors": [{"id": name[b], **({"xy": _xy(f.xy[b], 0.0)} if b in f.xy else {})} for b in dist],
+        "providers": [{"id": "P0", "volt": _r(vm_pu * NOMINAL_VOLT)}],
+        "distributors": [{"id": name[b]} for b in dist],
         "cities": cities,
         "lines": lines,
     }
@@ -96,10 +94,6 @@ def feeder_doc(f: Feeder, v_des_pu: float = 0.95) -> dict:
 def _r(x: float) -> float:
     """Twelve significant digits: the file is stable across platforms and still exact enough."""
     return float(f"{x:.12g}")
-
-
-def _xy(p: tuple[float, float], dy: float) -> list[float]:
-    return [_r(p[0] * 3.0), _r(p[1] * 3.0 - dy * 3.0)]
 
 
 def header(f: Feeder, v_des_pu: float) -> list[str]:

@@ -118,7 +118,7 @@ def _depths(n: int, edges: list[tuple[int, int]]) -> list[int]:
     return depth
 
 
-def _layout(n: int, edges: list[tuple[int, int]], depth: list[int]) -> list[tuple[float, float]]:
+def _layout(n: int, edges: list[tuple[int, int]], depth: list[int], leaf_gap: float = 2.0) -> list[tuple[float, float]]:
     """A tree layout: depth down the page, each subtree over its own span of columns (leaves one apart)."""
     kids: list[list[int]] = [[] for _ in range(n)]
     for a, b in edges:
@@ -135,9 +135,32 @@ def _layout(n: int, edges: list[tuple[int, int]], depth: list[int]) -> list[tupl
             x[v] = (x[kids[v][0]] + x[kids[v][-1]]) / 2
         else:
             x[v] = nxt[0]
-            nxt[0] += 2.0  # room for the city beside it
+            nxt[0] += leaf_gap  # room for the city beside it
     place(0)
     return [(x[i], -2.0 * depth[i]) for i in range(n)]
+
+
+def grid_layout(grid: Grid) -> dict[str, tuple[float, float]]:
+    """Positions for a drawing of any grid: distributors as a tree, cities and providers beside theirs.
+
+    The tree grows from the first provider's distributor, depth down the page, each subtree over its
+    own columns (a mesh's tie lines simply cross).
+    """
+    n = grid.n_dist
+    edges = [(int(a), int(b)) for a, b in zip(grid.line_a, grid.line_b, strict=True) if b < n]
+    fed = grid.line_a[grid.line_b >= grid.n_unknown]
+    root = int(fed[0]) if fed.size else 0
+    order = [root, *[i for i in range(n) if i != root]]  # renumber so the root is 0
+    new = {old: k for k, old in enumerate(order)}
+    redges = [(new[a], new[b]) for a, b in edges]
+    xy = _layout(n, redges, _depths(n, redges), leaf_gap=3.5)  # room for a city's label too
+    pos = {grid.distributors[old]: xy[k] for old, k in new.items()}
+    names = grid.bus_names
+    for a, b in zip(grid.line_a.tolist(), grid.line_b.tolist(), strict=True):
+        if b >= n:
+            x, y = pos[names[a]]
+            pos[names[b]] = (x + 0.9, y - 0.9) if b < grid.n_unknown else (x - 0.9, y + 0.9)
+    return pos
 
 
 def generate_doc(spec: GridSpec, name: str | None = None) -> dict:

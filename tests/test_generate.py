@@ -124,3 +124,22 @@ def test_on_a_grid_with_the_radial_solve_a_run_alone_equals_its_row_of_a_batch(t
     alone, _ = engine_run(str(path), "dvf", cfg, trial=1)
     assert np.array_equal(batch[1], alone)
     assert not np.array_equal(batch[0], batch[1])
+
+
+@pytest.mark.parametrize("grid", ["case33bw", "B"])
+def test_the_drawing_lays_a_feeder_out_as_a_tree_with_every_symbol_apart(grid, tmp_path):
+    from apps.report import draw_grid
+    from plant.generate import grid_layout
+
+    g = load_grid(grid)
+    pos = grid_layout(g)
+    assert set(pos) == set(g.bus_names)
+    pts = np.array(list(pos.values()))
+    gaps = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(len(pts)) * 1e9
+    assert gaps.min() >= 1.2, "no two symbols on top of each other"
+    # down the page from the provider: every distributor line goes from a higher row to a lower one
+    for a, b in zip(g.line_a, g.line_b, strict=True):
+        if b < g.n_dist:
+            assert pos[g.bus_names[a]][1] != pos[g.bus_names[b]][1]
+    png = draw_grid(tmp_path / "g.png", g)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
