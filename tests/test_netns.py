@@ -299,7 +299,8 @@ def test_four_hosts_of_sixteen_distributors_as_clients_of_a_router(farm, tmp_pat
     out = tmp_path / "out"
     learn, evals = 200, 100
     router_ep = f"tcp/{farm.addr('router')}:{PORT}"
-    client = ["--mode", "client", "--connect", router_ep, "--lease-ms", str(LEASE_MS), "--connect-timeout", "60"]
+    # The default lease (1 s): 66 processes on 2 cores can miss a 500 ms one at the end, when all close at once.
+    client = ["--mode", "client", "--connect", router_ep, "--connect-timeout", "60"]
     run = ["--grid", str(grid), "--learn-steps", str(learn), "--eval-steps", str(evals), "--run-id",
            f"farm-{os.getpid()}", "--start-timeout", "180"]
     t0 = time.monotonic()
