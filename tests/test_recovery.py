@@ -80,6 +80,7 @@ def test_a_killed_process_restarted_gives_the_cost_series_of_a_run_without_fault
     assert summary["runs"][0]["cost_series_sha256"] == _engine_sha()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(500)
 def test_two_faults_in_one_run_still_give_the_cost_series_of_a_run_without_fault(tmp_path):
     with Run(tmp_path, *ARGS) as run:
