@@ -27,6 +27,7 @@ ZENOHD_IMAGE=eclipse/zenoh:$ZENOHD_VERSION
 if [ "${ZENOHD:-1}" != 0 ] && ! docker image inspect "$ZENOHD_IMAGE" >/dev/null 2>&1; then
   cache=${DVF_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/dvf}/zenohd-$ZENOHD_VERSION
   if [ ! -x "$cache/bin/zenohd" ]; then
+    PATH="$PATH:${CARGO_HOME:-$HOME/.cargo}/bin"  # rustup's cargo, also where a login shell's PATH is not set up
     command -v cargo >/dev/null || { echo "cargo not found: cannot build $ZENOHD_IMAGE (ZENOHD=0 skips it)" >&2; exit 3; }
     start=$(date +%s)
     cargo install zenohd --version "$ZENOHD_VERSION" --locked --quiet --root "$cache"
