@@ -97,10 +97,20 @@ def cmd_grid(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_gen(args: argparse.Namespace) -> int:
-    """Write a generated grid (chain, tree, mesh or ring) with its baselines in the header."""
+def _write_grid(out: str | None, name: str, text: str):
+    """Write a made grid file to `out` (default NAME.toml); UsageError (one line) if it cannot be written."""
     from pathlib import Path
 
+    path = Path(out or f"{name}.toml")
+    try:
+        path.write_text(text)
+    except OSError as e:
+        raise UsageError(f"cannot write {path} ({e.strerror or e}); give --out a writable path") from None
+    return path
+
+
+def cmd_gen(args: argparse.Namespace) -> int:
+    """Write a generated grid (chain, tree, mesh or ring) with its baselines in the header."""
     from plant.generate import GridSpec, generate
 
     spec = GridSpec(family=args.family, distributors=args.distributors, providers=args.providers,
@@ -112,11 +122,7 @@ def cmd_gen(args: argparse.Namespace) -> int:
     if args.out == "-":
         print(text, end="")
         return 0
-    out = Path(args.out) if args.out else Path(f"{g.name}.toml")
-    try:
-        out.write_text(text)
-    except OSError as e:
-        raise UsageError(f"cannot write {out} ({e.strerror or e}); give --out a writable path") from None
+    out = _write_grid(args.out, g.name, text)
     best = f"{b.best:.3f} ({b.method})" if b.best == b.best else "not searched"
     print(f"wrote {out}: grid {g.name}, {g.n_dist} distributors, {g.n_lines} lines, "
           f"{g.table_entries * 4 / 2**20:,.1f} MiB of tables per run; cost per step: all-minimum {b.all_min:.3f}, "
@@ -126,8 +132,6 @@ def cmd_gen(args: argparse.Namespace) -> int:
 
 def cmd_import(args: argparse.Namespace) -> int:
     """Write a real feeder from pandapower's networks as a grid (the optional extra `grids`)."""
-    from pathlib import Path
-
     from plant import feeders, generate
     from plant.grid import grid_from_dict
 
@@ -143,11 +147,7 @@ def cmd_import(args: argparse.Namespace) -> int:
     g = grid_from_dict(doc)
     b = generate.baselines(g, restarts=args.restarts)
     text = generate.to_toml(doc, [*feeders.header(f, args.v_des_pu), "", *generate.baseline_lines(g, b)])
-    out = Path(args.out or f"{g.name}.toml")
-    try:
-        out.write_text(text)
-    except OSError as e:
-        raise UsageError(f"cannot write {out} ({e.strerror or e}); give --out a writable path") from None
+    out = _write_grid(args.out, g.name, text)
     print(f"wrote {out}: grid {g.name}, {g.n_dist} distributors, {g.n_city} cities, {g.n_lines} lines; cost per "
           f"step: all-minimum {b.all_min:.3f}, greedy {b.greedy:.1f}, random {b.random_mean:.1f}")
     return 0

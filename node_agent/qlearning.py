@@ -193,10 +193,13 @@ class SparseRows:
             rest[first] = False
             keys, ids = keys[rest], ids[rest]
 
-    def write(self, keys: np.ndarray, col: np.ndarray, values: np.ndarray) -> None:
-        """rows[key][col] = value for each key (distinct within a call), allocating rows for new keys."""
+    def write(self, keys: np.ndarray, col: np.ndarray, values: np.ndarray, ids: np.ndarray | None = None) -> None:
+        """rows[key][col] = value for each key (distinct within a call), allocating rows for new keys.
+
+        `ids`: the keys' find() result, if the caller has it already.
+        """
         keys, col, values = keys.reshape(-1), col.reshape(-1), values.reshape(-1)
-        ids = self.find(keys)
+        ids = self.find(keys) if ids is None else ids.reshape(-1).copy()
         new = ids < 0
         if new.any():
             n_new = int(new.sum())
@@ -252,5 +255,9 @@ def sparse_update(store: SparseRows, layout: TableLayout, s: np.ndarray, a: np.n
                   alpha: float) -> None:
     """update() on sparse rows, with the dense update's arithmetic."""
     keys = row_keys(layout, s)
-    q_sa = np.take_along_axis(store.read(keys), a[..., None], axis=-1)[..., 0].astype(np.float64)
-    store.write(keys, a, ((1.0 - alpha) * q_sa + alpha * target).astype(np.float32))
+    ids = store.find(keys)  # one probe for the read and the write
+    q_sa = np.zeros(ids.shape, dtype=np.float32)  # an unwritten row reads as zeros
+    hit = ids >= 0
+    q_sa[hit] = store.rows[ids[hit], a[hit]]
+    q_sa = q_sa.astype(np.float64)
+    store.write(keys, a, ((1.0 - alpha) * q_sa + alpha * target).astype(np.float32), ids)

@@ -39,7 +39,6 @@ class Feeder:
     lines: tuple[tuple[int, int, float], ...]  # (from bus, to bus, resistance in ohm), in service
     loads: tuple[tuple[int, float], ...]  # (bus, active power in MW), in service, scaled
     ext_grids: tuple[tuple[int, float], ...]  # (bus, vm_pu)
-    xy: dict[int, tuple[float, float]]  # bus -> position, where known
     dropped: str = ""  # what the importer left out, for the header
 
 
@@ -127,14 +126,5 @@ def from_pandapower(net, name: str) -> Feeder:
                       float(row.r_ohm_per_km) * float(row.length_km) / float(row.parallel)))
     loads = tuple((int(r.bus), float(r.p_mw) * float(r.scaling)) for r in net.load.itertuples() if r.in_service)
     ext = tuple((int(r.bus), float(r.vm_pu)) for r in net.ext_grid.itertuples() if r.in_service)
-    xy: dict[int, tuple[float, float]] = {}
-    if "geo" in net.bus:
-        import json
-
-        for idx, geo in net.bus.geo.items():
-            if isinstance(geo, str):
-                c = json.loads(geo).get("coordinates")
-                if isinstance(c, list) and len(c) == 2:
-                    xy[int(idx)] = (float(c[0]), float(c[1]))
-    return Feeder(name, vn[0], tuple(int(b) for b in net.bus.index), tuple(lines), loads, ext, xy,
+    return Feeder(name, vn[0], tuple(int(b) for b in net.bus.index), tuple(lines), loads, ext,
                   f"{dropped} line(s) out of service (open tie switches)" if dropped else "")

@@ -171,18 +171,21 @@ class Plant(Role):
     def save_checkpoint(self) -> None:
         """Write the state at the start of the last published tick (exact recovery keeps only its snapshots)."""
         if self.snap is not None and not self.exact:
-            tick, arrays, flags = self.snap
-            history = np.array(self.costs.history[:tick], dtype=np.float64)
-            self.ckpt.save({**arrays, "history": history}, tick=tick, **flags)
+            tick, arrays, flags = self._snap_arrays()
+            self.ckpt.save(arrays, tick=tick, **flags)
 
     def _save_snapshot(self) -> None:
         """Snapshot of the tick boundary just published (exact recovery)."""
         if self.snap is None:  # no checkpoint directory: a recovery replays from tick 0
             return
-        tick, arrays, flags = self.snap
-        history = np.array(self.costs.history[:tick], dtype=np.float64)
-        self.ckpt.save_snapshot(tick, {**arrays, "history": history}, **flags)
+        tick, arrays, flags = self._snap_arrays()
+        self.ckpt.save_snapshot(tick, arrays, **flags)
         self.svc.log(tick, "checkpoint")
+
+    def _snap_arrays(self) -> tuple[int, dict[str, np.ndarray], dict]:
+        """The last published tick, its arrays with the cost history up to it, and its flags."""
+        tick, arrays, flags = self.snap
+        return tick, {**arrays, "history": np.array(self.costs.history[:tick], dtype=np.float64)}, flags
 
     def rollback_to(self, tick: int) -> None:
         """Back to snapshot `tick` (0: the first reset); its observations go out again at the go."""

@@ -52,13 +52,13 @@ def test_the_33_bus_mapping_and_an_independent_solve_of_the_raw_feeder():
 
 
 def test_feeders_the_importer_cannot_map_are_one_line():
-    f = feeders.Feeder("x", 10.0, (0, 1), ((0, 1, 0.5),), ((1, 0.1),), ((0, 1.0), (1, 1.0)), {})
+    f = feeders.Feeder("x", 10.0, (0, 1), ((0, 1, 0.5),), ((1, 0.1),), ((0, 1.0), (1, 1.0)))
     with pytest.raises(GridError, match="2 external grids"):
         feeders.feeder_doc(f)
     with pytest.raises(GridError, match="desired voltage 2"):
         feeders.feeder_doc(f, v_des_pu=2.0)
     with pytest.raises(GridError, match="has resistance 0"):
-        feeders.feeder_doc(feeders.Feeder("y", 10.0, (0, 1), ((0, 1, 0.0),), ((1, 0.1),), ((0, 1.0),), {}))
+        feeders.feeder_doc(feeders.Feeder("y", 10.0, (0, 1), ((0, 1, 0.0),), ((1, 0.1),), ((0, 1.0),)))
     p = subprocess.run([*DVF, "import", "--network", "no_such_feeder"], cwd=ROOT, capture_output=True, text=True,
                        timeout=120)
     assert p.returncode == 2 and p.stderr.strip() == ("dvf import: error: pandapower.networks has no network "
