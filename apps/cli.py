@@ -11,7 +11,7 @@ from dvf.errors import EXIT_USAGE, DvfError
 from dvf.signals import Stop
 
 # The modules of apps/ with a register(sub), in the order `dvf --help` lists them.
-COMMANDS = ("report", "grids", "launcher", "demo", "roles", "router", "compose", "watch", "acl")
+COMMANDS = ("report", "study", "grids", "launcher", "demo", "roles", "router", "compose", "watch", "acl")
 
 
 def build_parser(commands: tuple[str, ...] = COMMANDS) -> argparse.ArgumentParser:

@@ -92,7 +92,7 @@ def per_node_loop(grid_name: str, cfg: ExperimentConfig, spec: RunSpec) -> np.nd
     nodes = []
     for i in range(g.n_dist):
         ag = TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], [spec.trial], tl)
-        wr, wv = weight_rows(spec.algorithm, i, g.neighbours[i], g.n_dist)
+        wr, wv = weight_rows(spec.algorithm, i, g.neighbours[i], g.n_dist, cfg.learning.f_self_weight)
         nodes.append((ag, vw.select(np.array([i])), wr[None, None], wv[None, None]))
     cost = np.zeros(p.total_steps)
     plant.reset(0)

@@ -148,6 +148,24 @@ class LearningConfig:
     # MiB of float32 entries one distributor's dense Q table may take; a bigger one (or tables of a batch
     # that would not fit in memory) makes the tables sparse: rows stored once visited, same results [choice]
     table_budget_mib: float = 64.0
+    # Ablations of what the paper leaves open (docs/study.md); the defaults are the reading of docs/model.md.
+    q_init: float = 0.0  # value of every Q entry before its first update, in reward units (V) [choice]
+    q_first_update: str = "average"  # average: like any update; replace: Q[s, a] <- its first target [choice]
+    alpha_shape: str = "geometric"  # geometric | linear | constant: alpha0 towards alpha0 * alpha_decay [choice]
+    eps_shape: str = "geometric"  # geometric | linear: epsilon from 1 towards eps_final after the hold [choice]
+    episode_end: str = "bootstrap"  # bootstrap: the last tick of an episode bootstraps from x'; terminal: V = 0
+    f_self_weight: float = -1.0  # weight of a node itself in F; -1: the simple average 1 / (1 + deg) [paper]
+    tie_break: str = "random"  # random: a uniform draw among tied greedy actions; first: the lowest [choice]
+
+
+# The string fields of LearningConfig and their values (the first is the default).
+LEARNING_CHOICES = {
+    "q_first_update": ("average", "replace"),
+    "alpha_shape": ("geometric", "linear", "constant"),
+    "eps_shape": ("geometric", "linear"),
+    "episode_end": ("bootstrap", "terminal"),
+    "tie_break": ("random", "first"),
+}
 
 
 @dataclass(frozen=True)
@@ -184,6 +202,11 @@ class ExperimentConfig:
                 and 0 <= lr.eps_hold_frac <= 1 and 0 < lr.eps_final <= 1 and 0 <= lr.eval_epsilon <= 1):
             raise ConfigError("learning: need 0<gamma<1, 0<alpha0<=1, 0<alpha_decay<=1, "
                               "0<=eps_hold_frac<=1, 0<eps_final<=1, 0<=eval_epsilon<=1")
+        for name, choices in LEARNING_CHOICES.items():
+            if getattr(lr, name) not in choices:
+                raise ConfigError(f"learning.{name} is {getattr(lr, name)!r}; use one of {', '.join(choices)}")
+        if not (lr.f_self_weight == -1.0 or 0.0 <= lr.f_self_weight <= 1.0):
+            raise ConfigError(f"learning.f_self_weight is {lr.f_self_weight}; use -1 (simple average) or 0..1")
 
     def outages_of(self, grid: str) -> tuple[LineOutage, ...]:
         """The outages scheduled on the grid named `grid`."""
@@ -208,6 +231,14 @@ class GridIdentity(Protocol):
     name: str
     source: str
     sha256: str
+
+
+def start_timeout_s(n_distributors: int) -> float:
+    """The default start timeout of a grid: 60 s plus 0.5 s per process (a node each, the plant, the orchestrator).
+
+    Measured on 2 cores: 128 distributors' processes all ready 15 s after launch; this leaves 4x that.
+    """
+    return 60.0 + 0.5 * (n_distributors + 2)
 
 
 @dataclass(frozen=True)

@@ -52,12 +52,18 @@ def summarize(records: list[RunRecord]) -> dict[str, dict[str, dict]]:
         out.setdefault(r.grid, {}).setdefault(r.algorithm, {"costs": []})["costs"].append(r.eval_avg_cost)
     for algs in out.values():
         for cell in algs.values():
-            c = np.array([x for x in cell.pop("costs") if x is not None], dtype=np.float64)
-            cell["n"] = int(c.size)
-            cell["mean"] = float(c.mean()) if c.size else None
-            half = float(_t_975(c.size - 1) * c.std(ddof=1) / np.sqrt(c.size)) if c.size > 1 else None
-            cell["ci95"] = half
+            c = [x for x in cell.pop("costs") if x is not None]
+            cell["n"] = len(c)
+            cell["mean"], cell["ci95"] = mean_ci95(c)
     return out
+
+
+def mean_ci95(values) -> tuple[float | None, float | None]:
+    """Mean and the half-width of its 95 % Student-t confidence interval (None where too few values)."""
+    c = np.asarray(values, dtype=np.float64)
+    mean = float(c.mean()) if c.size else None
+    half = float(_t_975(c.size - 1) * c.std(ddof=1) / np.sqrt(c.size)) if c.size > 1 else None
+    return mean, half
 
 
 def write_summary(out_dir: Path, cfg: ExperimentConfig, records: list[RunRecord], wall_s: float,

@@ -58,9 +58,17 @@ class Timeline:
         return "learn" if self.learns(t) else "eval"
 
     def alpha(self, t: int) -> float:
-        """Learning rate of the transition of tick t: alpha0 * alpha_decay ** (t / learn_steps)."""
+        """Learning rate of the transition of tick t: alpha0 * alpha_decay ** (t / learn_steps) (alpha_shape)."""
         lr = self.learning
+        if lr.alpha_shape == "constant":
+            return lr.alpha0
+        if lr.alpha_shape == "linear":
+            return lr.alpha0 * (1.0 - (1.0 - lr.alpha_decay) * t / self.protocol.learn_steps)
         return lr.alpha0 * lr.alpha_decay ** (t / self.protocol.learn_steps)
+
+    def bootstraps(self, t: int) -> bool:
+        """Whether the target of tick t's transition includes gamma * V(x'): not at an episode's end if terminal."""
+        return self.learning.episode_end == "bootstrap" or (t + 1) % self.protocol.episode_steps != 0
 
     def epsilon(self, t: int) -> float:
         """Exploration rate when acting at tick t: 1, then a geometric decay to eps_final, then eval_epsilon."""
@@ -70,6 +78,8 @@ class Timeline:
         hold = int(round(lr.eps_hold_frac * n))
         if t < hold:
             return 1.0
+        if lr.eps_shape == "linear":
+            return 1.0 - (1.0 - lr.eps_final) * (t - hold) / max(1, n - hold)
         return lr.eps_final ** ((t - hold) / max(1, n - hold))
 
 

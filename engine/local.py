@@ -55,7 +55,8 @@ class LocalEngine:
         adj = self.grid.adjacency
         if self.plant.outages:
             adj = topology.adjacency(self.grid, topology.in_service(self.grid, self.plant.outages, tick))
-        mats = {alg: weight_matrices(alg, adj) for alg in {r.algorithm for r in self.runs}}
+        sw = self.cfg.learning.f_self_weight
+        mats = {alg: weight_matrices(alg, adj, sw) for alg in {r.algorithm for r in self.runs}}
         self.wr = np.stack([mats[r.algorithm][0] for r in self.runs])
         self.wv = np.stack([mats[r.algorithm][1] for r in self.runs])
         # Large grids: sums over each node's neighbours only (the same terms in the same order).

@@ -54,11 +54,18 @@ class TabularAgents:
         self.node_ids = np.asarray(node_ids, dtype=np.int64)
         self.sparse: ql.SparseRows | None = None
         self.q: np.ndarray | None = None
-        if wants_sparse(entries, self.trials.size, timeline.learning.table_budget_mib):
-            self.sparse = ql.SparseRows(self.layout.a_max)
+        self.updated: np.ndarray | None = None  # (B, entries) bool, only for learning.q_first_update = "replace"
+        lr = timeline.learning
+        if wants_sparse(entries, self.trials.size, lr.table_budget_mib):
+            if lr.q_first_update != "average":
+                raise DvfError(f"learning.q_first_update = {lr.q_first_update!r} needs dense tables, and these "
+                               f"({max(entries):,} entries per node) are sparse; use it on smaller grids")
+            self.sparse = ql.SparseRows(self.layout.a_max, fill=lr.q_init)
         else:
             check_table_memory(sum(entries), self.trials.size)
-            self.q = ql.new_tables(self.layout, self.trials.size)
+            self.q = ql.new_tables(self.layout, self.trials.size, lr.q_init)
+            if lr.q_first_update == "replace":
+                self.updated = np.zeros(self.q.shape, dtype=bool)
         self.timeline = timeline
         streams = np.array([rng.Stream.EXPLORE, rng.Stream.ACTION, rng.Stream.TIE])
         # (3, B, N) keys of the three acting streams.
@@ -79,6 +86,8 @@ class TabularAgents:
         """Actions (B, N) chosen at `tick` in states s (B, N), and V(s) from the same table."""
         u = self._draws(tick)
         eps = self.timeline.epsilon(tick)
+        if self.timeline.learning.tie_break == "first":
+            u = (u[0], u[1], np.zeros_like(u[2]))
         if self.sparse is not None:
             return ql.act_from_rows(ql.sparse_q_rows(self.sparse, self.layout, s), self.layout, eps, u[0], u[1], u[2])
         return ql.act(self.q, self.layout, s, eps, u[0], u[1], u[2])
@@ -91,31 +100,37 @@ class TabularAgents:
 
     # ---- the tables as a whole (checkpoints, digests) ----------------------------------------------------------
     def table_arrays(self) -> dict[str, np.ndarray]:
-        """The tables as named arrays: `q` (dense) or `keys`, `ids`, `rows` (sparse)."""
-        return {"q": self.q} if self.sparse is None else self.sparse.arrays()
+        """The tables as named arrays: `q` (and `updated`) if dense, or `keys`, `ids`, `rows` (sparse)."""
+        if self.sparse is not None:
+            return self.sparse.arrays()
+        return {"q": self.q} if self.updated is None else {"q": self.q, "updated": self.updated}
 
     def load_tables(self, arrays: dict[str, np.ndarray]) -> None:
         """Back to tables saved by table_arrays (CheckpointError-free: the caller checked the names)."""
         if self.sparse is None:
             self.q[...] = arrays["q"]
+            if self.updated is not None:
+                self.updated[...] = arrays["updated"]
         else:
             self.sparse.load(arrays)
 
     def reset_tables(self) -> None:
-        """All entries back to zero."""
+        """All entries back to their initial value (learning.q_init)."""
         if self.sparse is None:
-            self.q[...] = 0.0
+            self.q[...] = self.timeline.learning.q_init
+            if self.updated is not None:
+                self.updated[...] = False
         else:
-            self.sparse = ql.SparseRows(self.layout.a_max)
+            self.sparse = ql.SparseRows(self.layout.a_max, fill=self.timeline.learning.q_init)
 
     def table_shapes(self) -> dict[str, tuple[int, ...]]:
         """Shapes a saved dense table must have (a sparse one has no fixed shape)."""
-        return {"q": self.q.shape} if self.sparse is None else {}
+        return {k: v.shape for k, v in self.table_arrays().items()} if self.sparse is None else {}
 
     def table_sha256(self) -> str:
         """Digest of the tables: of the dense bytes, or of the written rows in key order (sparse)."""
         if self.sparse is None:
-            return hashlib.sha256(self.q.tobytes()).hexdigest()
+            return hashlib.sha256(b"".join(x.tobytes() for x in self.table_arrays().values())).hexdigest()
         a = self.sparse.arrays()
         return hashlib.sha256(a["keys"].tobytes() + a["rows"][a["ids"]].tobytes()).hexdigest()
 
@@ -123,7 +138,7 @@ class TabularAgents:
         """(B, entries) float32 tables, sparse ones expanded (for digests and tests of small grids)."""
         if self.sparse is None:
             return self.q
-        q = ql.new_tables(self.layout, self.trials.size)
+        q = ql.new_tables(self.layout, self.trials.size, self.timeline.learning.q_init)
         a = self.sparse.arrays()
         run, state = np.divmod(a["keys"], self.layout.states_total)
         node = np.searchsorted(self.layout.state_offset, state, side="right") - 1
@@ -139,8 +154,10 @@ class TabularAgents:
         """Update Q[s, a] of the transition of `tick` (a no-op in the evaluation phase)."""
         if not self.timeline.learns(tick):
             return
+        if not self.timeline.bootstraps(tick):
+            value_term = np.zeros_like(value_term)  # learning.episode_end = "terminal"
         target = ql.td_target(reward_term, value_term, self.timeline.learning.gamma)
         if self.sparse is not None:
             ql.sparse_update(self.sparse, self.layout, s, a, target, self.timeline.alpha(tick))
         else:
-            ql.update(self.q, self.layout, s, a, target, self.timeline.alpha(tick))
+            ql.update(self.q, self.layout, s, a, target, self.timeline.alpha(tick), self.updated)

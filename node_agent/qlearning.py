@@ -40,9 +40,9 @@ def table_layout(n_states: np.ndarray, n_actions: np.ndarray) -> TableLayout:
                        state_offset, int(n_states.sum()))
 
 
-def new_tables(layout: TableLayout, n_runs: int) -> np.ndarray:
-    """(B, total) zero-initialised Q tables."""
-    return np.zeros((n_runs, layout.total), dtype=np.float32)
+def new_tables(layout: TableLayout, n_runs: int, q_init: float = 0.0) -> np.ndarray:
+    """(B, total) Q tables with every entry at q_init (float32)."""
+    return np.full((n_runs, layout.total), q_init, dtype=np.float32)
 
 
 def _row_index(layout: TableLayout, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -126,12 +126,21 @@ def td_target(reward_term: np.ndarray, value_term: np.ndarray, gamma: float) -> 
 
 
 def update(q: np.ndarray, layout: TableLayout, s: np.ndarray, a: np.ndarray, target: np.ndarray,
-           alpha: float) -> None:
-    """In place: Q[s, a] <- (1 - alpha) Q[s, a] + alpha * target, for every run and node."""
+           alpha: float, updated: np.ndarray | None = None) -> None:
+    """In place: Q[s, a] <- (1 - alpha) Q[s, a] + alpha * target, for every run and node.
+
+    ``updated`` (bool, q's shape): entries updated before; where False, Q[s, a] <- target instead
+    (learning.q_first_update = "replace"), and it becomes True.
+    """
     flat = (np.arange(q.shape[0]) * q.shape[1])[:, None] + layout.offset + s * layout.n_actions + a
     q_flat = q.reshape(-1)  # a view: q is C-contiguous
     q_sa = q_flat[flat].astype(np.float64)
-    q_flat[flat] = ((1.0 - alpha) * q_sa + alpha * target).astype(np.float32)
+    q_new = ((1.0 - alpha) * q_sa + alpha * target).astype(np.float32)
+    if updated is not None:
+        seen = updated.reshape(-1)
+        q_new = np.where(seen[flat], q_new, np.asarray(target, dtype=np.float32))
+        seen[flat] = True
+    q_flat[flat] = q_new
 
 
 # ---- sparse tables: a row per (run, node, state) written so far ------------------------------------------------
@@ -140,15 +149,16 @@ def update(q: np.ndarray, layout: TableLayout, s: np.ndarray, a: np.ndarray, tar
 class SparseRows:
     """Q rows stored only once written: an open-addressing hash of int64 keys to rows of a growing store.
 
-    A row never written reads as zeros, as a fresh dense table does, so learning is the same bit for
+    A row never written reads as `fill` (zeros by default), as a fresh dense table does, so learning is the same bit for
     bit (tested against the dense tables); memory follows the states visited, not the states there are.
     Lookups are vectorised linear probing: their cost follows the batch, not the rows stored.
     """
 
     _MUL = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing
 
-    def __init__(self, a_max: int, capacity: int = 1 << 12) -> None:
+    def __init__(self, a_max: int, capacity: int = 1 << 12, fill: float = 0.0) -> None:
         self.a_max = a_max
+        self.fill = np.float32(fill)  # what an entry never written reads as (learning.q_init)
         self._alloc_slots(capacity)
         self.rows = np.zeros((0, a_max), dtype=np.float32)  # capacity grows by doubling
         self.n = 0  # rows in use
@@ -178,7 +188,7 @@ class SparseRows:
     def read(self, keys: np.ndarray) -> np.ndarray:
         """(*keys.shape, a_max) float32 rows of the keys, zeros where none was written."""
         ids = self.find(keys)
-        out = np.zeros((*keys.shape, self.a_max), dtype=np.float32)
+        out = np.full((*keys.shape, self.a_max), self.fill, dtype=np.float32)
         hit = ids >= 0
         out[hit] = self.rows[ids[hit]]
         return out
@@ -204,7 +214,8 @@ class SparseRows:
         if new.any():
             n_new = int(new.sum())
             if self.n + n_new > self.rows.shape[0]:
-                grown = np.zeros((max(2 * self.rows.shape[0], self.n + n_new, 1024), self.a_max), dtype=np.float32)
+                grown = np.full((max(2 * self.rows.shape[0], self.n + n_new, 1024), self.a_max), self.fill,
+                                dtype=np.float32)
                 grown[: self.n] = self.rows[: self.n]
                 self.rows = grown
             if 2 * (self.n + n_new) > self.slot_key.size:  # keep the hash at most half full
@@ -256,7 +267,7 @@ def sparse_update(store: SparseRows, layout: TableLayout, s: np.ndarray, a: np.n
     """update() on sparse rows, with the dense update's arithmetic."""
     keys = row_keys(layout, s)
     ids = store.find(keys)  # one probe for the read and the write
-    q_sa = np.zeros(ids.shape, dtype=np.float32)  # an unwritten row reads as zeros
+    q_sa = np.full(ids.shape, store.fill, dtype=np.float32)  # an unwritten row reads as the fill
     hit = ids >= 0
     q_sa[hit] = store.rows[ids[hit], a[hit]]
     q_sa = q_sa.astype(np.float64)

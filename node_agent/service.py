@@ -365,7 +365,8 @@ class Node(Role):
         linked = self._linked(t - 1)
         got = {j: m for j, m in self.nb.get(t, {}).items() if j in linked}
         # F over the linked neighbours that reported for this tick (all of them in a clean run).
-        wr, wv = weight_rows(self.rc.algorithm, self.i, [self.grid.node_index(j) for j in got], self.n)
+        wr, wv = weight_rows(self.rc.algorithm, self.i, [self.grid.node_index(j) for j in got], self.n,
+                             self.rc.experiment.learning.f_self_weight)
         r_vec = np.zeros((1, self.n))
         v_vec = np.zeros((1, self.n))
         r_vec[0, self.i], v_vec[0, self.i] = r_own, v_own

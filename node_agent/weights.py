@@ -5,16 +5,25 @@ from __future__ import annotations
 import numpy as np
 
 
-def average_row(i: int, live_neighbours, n_nodes: int) -> np.ndarray:
-    """(N,) row i of F: 1 / (1 + deg_i) on i and its live distributor neighbours, else 0."""
+def average_row(i: int, live_neighbours, n_nodes: int, self_weight: float = -1.0) -> np.ndarray:
+    """(N,) row i of F: 1 / (1 + deg_i) on i and its live distributor neighbours, else 0.
+
+    ``self_weight`` in [0, 1] (learning.f_self_weight) puts that weight on i and shares the rest
+    equally among the neighbours; -1 is the simple average. A node without neighbours weighs itself 1.
+    """
     nb = sorted(set(int(j) for j in live_neighbours) - {i})
     row = np.zeros(n_nodes)
-    row[[i, *nb]] = 1.0 / (1 + len(nb))
+    if self_weight < 0 or not nb:
+        row[[i, *nb]] = 1.0 / (1 + len(nb))
+    else:
+        row[nb] = (1.0 - self_weight) / len(nb)
+        row[i] = self_weight
     return row
 
 
-def weight_rows(algorithm: str, i: int, live_neighbours, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
-    """Row i of (WR, WV) for an algorithm; all a node ever needs of the two matrices."""
+def weight_rows(algorithm: str, i: int, live_neighbours, n_nodes: int,
+                self_weight: float = -1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Row i of (WR, WV) for an algorithm (F's self weight as in average_row); all a node needs of them."""
     eye = np.zeros(n_nodes)
     eye[i] = 1.0
     if algorithm == "global":
@@ -22,16 +31,16 @@ def weight_rows(algorithm: str, i: int, live_neighbours, n_nodes: int) -> tuple[
     if algorithm == "local":
         return eye, eye.copy()
     if algorithm == "dreward":
-        return average_row(i, live_neighbours, n_nodes), eye
+        return average_row(i, live_neighbours, n_nodes, self_weight), eye
     if algorithm == "dvf":
-        return eye, average_row(i, live_neighbours, n_nodes)
+        return eye, average_row(i, live_neighbours, n_nodes, self_weight)
     raise ValueError(f"unknown algorithm {algorithm!r} (dvf.config.ALGORITHMS lists the four)")
 
 
-def weight_matrices(algorithm: str, adjacency: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def weight_matrices(algorithm: str, adjacency: np.ndarray, self_weight: float = -1.0) -> tuple[np.ndarray, np.ndarray]:
     """(WR, WV), each (N, N), for an algorithm on a distributor adjacency matrix (N, N) bool."""
     n = adjacency.shape[0]
-    rows = [weight_rows(algorithm, i, np.flatnonzero(adjacency[i]), n) for i in range(n)]
+    rows = [weight_rows(algorithm, i, np.flatnonzero(adjacency[i]), n, self_weight) for i in range(n)]
     return np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
 
 

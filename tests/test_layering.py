@@ -1,7 +1,7 @@
 """Who may import what: one direction of imports, zenoh only at the edge, kernels on numpy and the standard library.
 
 The layers, lowest first (README "Layout" draws them):
-base (dvf/) -> domain (plant/, node_agent/) -> runners (engine/ and the three role processes)
+base (dvf/) -> domain (plant/, node_agent/) -> runners (engine/, studies/ and the three role processes)
 -> apps (apps/) -> the CLI (apps/cli.py and the packages' __main__.py). A module may import its
 own layer and those below it, never one above.
 """
@@ -12,7 +12,7 @@ from pathlib import Path
 
 from tests.helpers import ROOT
 
-PACKAGES = ("dvf", "plant", "node_agent", "orchestrator", "engine", "apps")
+PACKAGES = ("dvf", "plant", "node_agent", "orchestrator", "engine", "studies", "apps")
 LAYERS = ("base", "domain", "runners", "apps", "cli")
 RUNNERS = {"plant/service.py", "node_agent/service.py", "orchestrator/service.py", "orchestrator/__init__.py"}
 ZENOH_ALLOWED = {"dvf/transport.py", "dvf/service.py", "apps/router.py", "plant/service.py", "node_agent/service.py",
@@ -26,7 +26,7 @@ def layer(rel: str) -> str:
     pkg = rel.split("/")[0]
     if rel.endswith("/__main__.py") or rel == "apps/cli.py":
         return "cli"
-    if rel in RUNNERS or pkg == "engine":
+    if rel in RUNNERS or pkg in ("engine", "studies"):
         return "runners"
     return {"dvf": "base", "plant": "domain", "node_agent": "domain", "apps": "apps"}[pkg]
 

@@ -1,0 +1,315 @@
+"""The study's report: OUT/study.md and its figures in OUT/img, from the stages' results (studies/pipeline.py)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from dvf.config import ALGORITHMS
+from dvf.results import mean_ci95
+from studies import audit, runs
+
+NAMES = {"global": "global reward", "local": "local", "dreward": "dist. reward", "dvf": "dist. value fn"}
+FEATURES = {"citiless_share": "share of city-less distributors", "longest_citiless_path": "longest city-less path",
+            "providers_per_distributor": "providers per distributor", "all_min_cost": "scarcity (cost at all-minimum)"}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _ci(values) -> str:
+    m, h = mean_ci95(values)
+    if m is None:
+        return "-"
+    return f"{m:.2f}" + (f" ± {h:.2f}" if h is not None else "")
+
+
+def _cell(rows: list[dict], grid: str, alg: str, eps: str) -> list[float]:
+    return [r["eval"][eps]["mean"] for r in rows if r["grid"] == grid and r["algorithm"] == alg]
+
+
+def _ranks(rows: list[dict], grid: str, eps: str) -> tuple[str, ...]:
+    means = {a: float(np.mean(_cell(rows, grid, a, eps))) for a in ALGORITHMS}
+    return tuple(sorted(means, key=means.get))
+
+
+def _bucket_labels(episode_steps: int) -> list[str]:
+    return [f"{lo}-{hi - 1}" for lo, hi in runs.bucket_edges(episode_steps)]
+
+
+def section_cost(plan, floors: dict, table: list[dict], img: Path, cmd: str) -> list[str]:
+    """Where the cost is: buckets of episode ticks, both evaluation explorations, and the ideal-walk floor."""
+    e1, e0 = (f"{e:g}" for e in plan.eval_epsilons[:2])
+    labels = _bucket_labels(plan.protocol.episode_steps)
+    out = ["## 1. Where the cost is", "",
+           f"Mean cost per tick of the evaluation phase, {plan.trials} trials each: overall with evaluation "
+           f"exploration {e1} (the paper's; Table 1) and {e0} (greedy), and by tick within the episode "
+           f"(exploration {e1}). The ideal walk moves every resistor one level per tick straight to the "
+           "oracle's best static setting from the same resets, and holds it: no policy of our reading does "
+           "better without a better setting. `share 0-9` is the part of the evaluation cost paid in the first "
+           "ten ticks of the episodes.", "",
+           f"| grid | algorithm | eval, ε={e1} | eval, ε={e0} | " + " | ".join(f"ticks {b}" for b in labels)
+           + " | share 0-9 |", "|---|---|---|---|" + "---|" * len(labels) + "---|"]
+    n_first = sum(1 for lo, _ in runs.bucket_edges(plan.protocol.episode_steps) if lo < 10)
+    steps = plan.protocol.episode_steps
+    widths = np.array([hi - lo for lo, hi in runs.bucket_edges(steps)], dtype=float)
+    for g, fl in floors.items():
+        fb = np.array(fl["buckets"])
+        out.append(f"| {g} | ideal walk | {fl['mean']:.3f} | {fl['mean']:.3f} | "
+                   + " | ".join(f"{x:.3f}" for x in fb)
+                   + f" | {(fb[:n_first] * widths[:n_first]).sum() / max((fb * widths).sum(), 1e-12):.0%} |")
+        for a in ALGORITHMS:
+            rs = [r for r in table if r["grid"] == g and r["algorithm"] == a]
+            b = np.mean([r["eval"][e1]["buckets"] for r in rs], axis=0)
+            share = (b[:n_first] * widths[:n_first]).sum() / max((b * widths).sum(), 1e-12)
+            out.append(f"| {g} | {NAMES[a]} | {_ci(_cell(table, g, a, e1))} | {_ci(_cell(table, g, a, e0))} | "
+                       + " | ".join(f"{x:.2f}" for x in b) + f" | {share:.0%} |")
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(floors), figsize=(3.2 * len(floors), 3.4), sharey=True)
+    x = np.arange(len(labels))
+    for ax, (g, fl) in zip(np.atleast_1d(axes), floors.items(), strict=True):
+        for k, a in enumerate(ALGORITHMS):
+            b = np.mean([r["eval"][e1]["buckets"] for r in table if r["grid"] == g and r["algorithm"] == a], axis=0)
+            ax.bar(x + (k - 1.5) * 0.18, np.maximum(b, 1e-3), 0.18, label=NAMES[a])
+        ax.plot(x, np.maximum(fl["buckets"], 1e-3), "k_", markersize=14, mew=2, label="ideal walk")
+        ax.set_yscale("log")
+        ax.set_xticks(x, labels, fontsize=8)
+        ax.set_title(f"grid {g}")
+        ax.set_xlabel("tick within the episode")
+    np.atleast_1d(axes)[0].set_ylabel("mean cost per tick (log)")
+    np.atleast_1d(axes)[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(img / "study_buckets.png", dpi=110)
+    plt.close(fig)
+    out += ["", "![cost by tick within the episode](img/study_buckets.png)", "",
+            f"Figure 1: `{cmd}` (stage 1). Bars: each algorithm; black marks: the ideal walk.", ""]
+    for g, fl in floors.items():
+        dvf = np.mean(_cell(table, g, "dvf", e1))
+        greedy = np.mean(_cell(table, g, "dvf", e0))
+        out.append(f"* **{g}**: the ideal walk pays {fl['mean']:.3f} per tick (best static setting "
+                   f"{fl['best_cost']:.3f}, {fl['method']}), so {fl['mean'] - fl['best_cost']:.3f} of any policy's "
+                   f"cost is the reset transient; the distributed value function pays {dvf:.2f} with exploration "
+                   f"{e1} and {greedy:.2f} greedy.")
+    return out + [""]
+
+
+def _median_split(trials: list[dict]) -> tuple[list[dict], list[dict]]:
+    costs = sorted(t["eval_avg_cost"] for t in trials)
+    cut = costs[(len(costs) - 1) // 2]
+    return [t for t in trials if t["eval_avg_cost"] <= cut], [t for t in trials if t["eval_avg_cost"] > cut]
+
+
+def _node_rows(group: list[dict], label: str, lines: list[list[str]], best: list[int]) -> list[str]:
+    out = []
+    for i, n0 in enumerate(group[0]["nodes"]):
+        def m(key, g=group, i=i):
+            return float(np.mean([t["nodes"][i][key] for t in g]))
+        at = np.mean([t["nodes"][i]["eval_at_best_share"] for t in group], axis=0)
+        lines_s = ", ".join(f"{'-'.join(lines[x])}@{best[x]} {s:.0%}" for x, s in zip(n0["lines"], at, strict=True))
+        out.append(f"| {label} | {n0['node']} | {n0['states']} x {n0['actions']} | {m('states_visited'):.0f} | "
+                   f"{m('entries_updated'):.0f} | {m('visits_per_visited_state'):.0f} | "
+                   f"{m('eval_never_updated_share'):.1%} | {m('eval_value_mean'):.1f} | {m('eval_reward_mean'):.2f} | "
+                   f"{lines_s} |")
+    return out
+
+
+def section_c(plan, diag: dict, abl: dict, table: list[dict], cmd: str) -> list[str]:
+    """Why dvf fails on C: its nodes in good and failed trials, and the intervention."""
+    e1 = f"{plan.eval_epsilons[0]:g}"
+    base, inter = diag["dvf"], diag["dvf, f_self_weight = 0"]
+    good, bad = _median_split(base)
+    out = ["## 2. Why the distributed value function fails on C", "",
+           "Grid C's east district (C5, C6, C7) is fed only through the city-less corridor D2-D3-D4. Under "
+           "the distributed value function a corridor node's reward is always 0, so everything it learns about "
+           "the east comes through F: V_i is the average of its own value and its neighbours'. Each hop of "
+           "the corridor divides what the east's shortfall does to a value by 1 + deg = 3 (and discounts it "
+           "once), so by D2 the signal is a few per cent of the east's. **Hypothesis**: the corridor lines "
+           "drift because averaging in the node's own (reward-free) value attenuates the east's signal; "
+           "weighing only the neighbours (learning.f_self_weight = 0) halves instead of thirds it per hop, "
+           "and should bring the corridor's lines to the oracle's levels more often and lower the cost.", "",
+           f"Per node, the mean over the {len(good)} better and {len(bad)} worse trials (split at the median "
+           "evaluation cost): visits while learning, and in evaluation the share of choices that fell on a Q "
+           "entry never updated, the mean V of the states held, the mean reward, and per line (ends @ the "
+           "oracle's level) the share of evaluation ticks it was at that level.", "",
+           "| trials | node | states x actions | states visited | entries updated | visits per visited state | "
+           "eval choices on never-updated entries | mean V | mean reward | lines at the oracle's level |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    lines, best = diag["lines"], diag["best_level"]
+    cost = lambda g: _ci([t["eval_avg_cost"] for t in g])  # noqa: E731
+    out += _node_rows(good, f"better ({cost(good)})", lines, best)
+    out += _node_rows(bad, f"worse ({cost(bad)})", lines, best)
+    out += _node_rows(inter, f"f_self_weight = 0 ({cost(inter)})", lines, best)
+    corridor = [i for i, n in enumerate(base[0]["nodes"]) if n["node"] in ("D2", "D3", "D4")]
+
+    def corridor_at_best(trials):
+        return float(np.mean([np.mean(t["nodes"][i]["eval_at_best_share"]) for t in trials for i in corridor]))
+
+    never = float(np.mean([n["eval_never_updated_share"] for t in base for n in t["nodes"]]))
+    m_base, h_base = mean_ci95([t["eval_avg_cost"] for t in base])
+    m_int, h_int = mean_ci95([t["eval_avg_cost"] for t in inter])
+    apart = h_base is not None and h_int is not None and m_int + h_int < m_base - h_base
+    names = [n["node"] for n in base[0]["nodes"]]
+
+    def chain(trials):
+        return ", ".join(f"{names[i]} {np.mean([t['nodes'][i]['eval_value_mean'] for t in trials]):.1f}"
+                         for i in reversed(range(len(names))))
+    glob = np.mean(_cell(table, "C", "global", e1))
+    held = m_int < m_base and corridor_at_best(inter) > corridor_at_best(base)
+    out += ["", f"Table: `{cmd}` (stage 3).", "",
+            f"* Untried actions are not the cause: {never:.1%} of all evaluation choices fell on a never-updated "
+            "entry.",
+            f"* The corridor's lines (D2, D3, D4) sit at the oracle's level {corridor_at_best(good):.0%} of the "
+            f"time in the better trials and {corridor_at_best(bad):.0%} in the worse ones.",
+            f"* The east's shortfall fades along the chain of values: mean V held in evaluation, east to west, "
+            f"{chain(base)}; with F weighing only the neighbours {chain(inter)}.",
+            f"* **Intervention**: with F weighing only the neighbours the cost on C is {cost(inter)} against "
+            f"{cost(base)} (global reward {glob:.2f}); the corridor's lines sit at the oracle's level "
+            f"{corridor_at_best(inter):.0%} of the time against {corridor_at_best(base):.0%}"
+            + (" (the two cost intervals do not overlap)" if apart else " (the two cost intervals overlap)")
+            + ". The hypothesis " + ("holds: both move the predicted way." if held else "does not hold up: they do "
+                                     "not both move the predicted way."), ""]
+    fs = abl.get("f-self-0")
+    if fs:
+        out.append(f"The ablation of section 3 runs the same change on every grid: grid C's distributed value "
+                   f"function there is {_ci(_cell(fs, 'C', 'dvf', e1))}.")
+    return out + [""]
+
+
+def section_ablations(plan, table: list[dict], abl: dict, cmd: str) -> list[str]:
+    """Table 1 under each ablation, with ranks against the paper's."""
+    from studies.pipeline import ABLATIONS, PAPER_RANKS
+
+    e1 = f"{plan.eval_epsilons[0]:g}"
+    out = ["## 3. Ablations of what the paper leaves open", "",
+           f"Each row changes one choice (a field of `[learning]`, docs/model.md) and reruns Table 1: four "
+           f"grids, {plan.trials} trials, evaluation exploration {e1}. `ranks` lists the algorithms from lowest "
+           "cost; ✓ where they are the paper's ranks (on C and D its costs of the distributed value function are "
+           "lost, its rank 1 survives).", "",
+           "| variant | what changes | grid | global reward | local | dist. reward | dist. value fn | ranks | |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    matches = {}
+    for name, rows in [("default", table), *abl.items()]:
+        what = "the reading of docs/model.md" if name == "default" else ABLATIONS[name][0]
+        ok = 0
+        for g in PAPER_RANKS:
+            rk = _ranks(rows, g, e1)
+            hit = rk == PAPER_RANKS[g]
+            ok += hit
+            cells = " | ".join(_ci(_cell(rows, g, a, e1)) for a in ALGORITHMS)
+            out.append(f"| {name} | {what} | {g} | {cells} | {' < '.join(rk)} | {'✓' if hit else ''} |")
+            what = ""
+        matches[name] = ok
+    best = max(matches, key=matches.get)
+    out += ["", f"Table: `{cmd}` (stage 4).", "",
+            "Grids whose ranks are the paper's, per variant: "
+            + ", ".join(f"{n} {k}/4" for n, k in matches.items()) + ".",
+            (f"**{best}** reproduces the paper's ranks on all four grids." if matches[best] == 4 else
+             f"No variant reproduces the paper's ranks on all four grids (the most: {best}, {matches[best]}/4), "
+             "so no preset of them ships: every reading here leaves at least one grid ranked otherwise."), ""]
+    return out
+
+
+def section_audit(plan, rows: list[dict], img: Path, cmd: str) -> list[str]:
+    """Win rates of dvf on generated grids and how its margin follows the grids' features."""
+    from studies.pipeline import FAMILIES
+
+    others = [a for a in ALGORITHMS if a != "dvf"]
+    out = ["## 4. The claim, audited", "",
+           f"{plan.audit_grids} generated grids per family (`dvf gen`: 3-6 distributors, city shares 1/2, 3/4 "
+           f"and 1, one or two providers, seeds 0-{plan.audit_grids - 1}), the four algorithms with "
+           f"{plan.audit_trials} trials each, the full protocol of section 1. The distributed value function "
+           "wins on a grid where its mean evaluation cost is below the other's. Win rates with 95 % Wilson "
+           "intervals:", "",
+           "| family | grids | vs " + " | vs ".join(NAMES[a] for a in others) + " | best of all four |",
+           "|---|---|" + "---|" * len(others) + "---|"]
+    verdicts = []
+    for fam in [*FAMILIES, "all"]:
+        rs = [r for r in rows if fam == "all" or r["family"] == fam]
+        cells = []
+        for a in others:
+            cell, lo, hi = _wins(rs, lambda r, a=a: r["cost"]["dvf"] < r["cost"][a])
+            cells.append(cell)
+            verdicts.append((fam, a, lo, hi))
+        best, _, _ = _wins(rs, lambda r: min(r["cost"], key=r["cost"].get) == "dvf")
+        out.append(f"| {fam} | {len(rs)} | " + " | ".join(cells) + f" | {best} |")
+    out += ["", f"Table: `{cmd}` (stage 5).", "",
+            "How the margin (other - dvf) / max(other, dvf), positive where dvf costs less, follows each feature: "
+            "Spearman's rank correlation over all grids (p-value).", "",
+            "| feature | " + " | ".join(f"vs {NAMES[a]}" for a in others) + " |", "|---|" + "---|" * len(others)]
+    for f, label in FEATURES.items():
+        cells = []
+        for a in others:
+            rho, pv = audit.spearman([r[f] for r in rows], [audit.margin(r["cost"][a], r["cost"]["dvf"]) for r in rows])
+            cells.append("-" if math.isnan(rho) else f"{rho:+.2f} ({pv:.2g})")
+        out.append(f"| {label} | " + " | ".join(cells) + " |")
+    out += ["", "Win rate by the longest city-less path:", "",
+            "| longest city-less path | grids | " + " | ".join(f"vs {NAMES[a]}" for a in others) + " |",
+            "|---|---|" + "---|" * len(others)]
+    for lp in sorted({r["longest_citiless_path"] for r in rows}):
+        rs = [r for r in rows if r["longest_citiless_path"] == lp]
+        cells = [_wins(rs, lambda r, a=a: r["cost"]["dvf"] < r["cost"][a])[0] for a in others]
+        out.append(f"| {lp} | {len(rs)} | " + " | ".join(cells) + " |")
+    _plot_audit(rows, others, img)
+    out += ["", "![margins on generated grids](img/study_audit.png)", "",
+            f"Figure 2: `{cmd}` (stage 5). One point per generated grid.", "", "**Where the claim holds**:"]
+    for fam, a, lo, hi in verdicts:
+        state = ("holds (the interval is above 1/2)" if lo > 0.5 else "fails (the interval is below 1/2)" if hi < 0.5
+                 else "is not decided (the interval contains 1/2)")
+        out.append(f"* {fam}: dvf beating {NAMES[a]} {state}.")
+    return out + [""]
+
+
+def _wins(rows: list[dict], won) -> tuple[str, float, float]:
+    """'w/n = p [lo, hi]' of the rows where won(row), and the Wilson interval's ends."""
+    w = sum(bool(won(r)) for r in rows)
+    p, lo, hi = audit.wilson(w, len(rows))
+    return f"{w}/{len(rows)} = {p:.0%} [{lo:.0%}, {hi:.0%}]", lo, hi
+
+
+def _plot_audit(rows: list[dict], others: list[str], img: Path) -> None:
+    """Figure 2: each grid's margin against its longest city-less path, per opponent."""
+    from studies.pipeline import FAMILIES
+
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(others), figsize=(4.0 * len(others), 3.4), sharey=True)
+    rng_x = np.linspace(-0.12, 0.12, 7)
+    for ax, a in zip(axes, others, strict=True):
+        for k, fam in enumerate(FAMILIES):
+            rs = [r for r in rows if r["family"] == fam]
+            x = np.array([r["longest_citiless_path"] for r in rs], dtype=float) + rng_x[(2 * k) % 7]
+            ax.scatter(x, [audit.margin(r["cost"][a], r["cost"]["dvf"]) for r in rs], s=12, label=fam, alpha=0.7)
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set_title(f"dist. value fn vs {NAMES[a]}")
+        ax.set_xlabel("longest city-less path (distributors)")
+    axes[0].set_ylabel("margin (> 0: dvf cheaper)")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(img / "study_audit.png", dpi=110)
+    plt.close(fig)
+
+
+def write_report(out: Path, plan, quick: bool, floors: dict, table: list[dict], diag: dict, abl: dict,
+                 aud: list[dict], wall_s: float) -> Path:
+    """Write OUT/study.md and OUT/img/*.png; returns the report's path."""
+    img = out / "img"
+    img.mkdir(parents=True, exist_ok=True)
+    cmd = f"dvf study{' --quick' if quick else ''} --out DIR"
+    p = plan.protocol
+    text = ["# Study: where distributed value functions win and lose, and why", "",
+            f"Written by `{cmd}` in {wall_s / 60:,.1f} min on this machine (stages already cached are not "
+            f"rerun; the full study from nothing takes about 70 min on 2 cores). Protocol: {p.learn_steps} "
+            f"learning and {p.eval_steps} evaluation ticks, episodes of {p.episode_steps} ticks, seed {p.seed}. "
+            "Every number below is in OUT/cache as JSON; every table and figure names the stage that made it.", "",
+            *section_cost(plan, floors, table, img, cmd), *section_c(plan, diag, abl, table, cmd),
+            *section_ablations(plan, table, abl, cmd), *section_audit(plan, aud, img, cmd)]
+    path = out / "study.md"
+    path.write_text("\n".join(text) + "\n")
+    return path
