@@ -130,23 +130,43 @@ def cmd_gen(args: argparse.Namespace) -> int:
     return 0
 
 
+SIMBENCH = "simbench:"  # --network simbench:CODE reads SimBench's grid CODE, e.g. 1-LV-rural1--0-sw
+
+
+def _network(network: str):
+    """The pandapower network `network` names: one of pandapower.networks, or simbench:CODE."""
+    if network.startswith(SIMBENCH):
+        try:
+            import simbench
+        except ImportError:
+            raise UsageError("dvf import simbench:... needs simbench: pip install '.[grids]'") from None
+        code = network[len(SIMBENCH) :]
+        try:
+            return simbench.get_simbench_net(code)
+        except Exception as e:  # noqa: BLE001 - simbench raises plain errors for unknown codes
+            hint = "try simbench:1-LV-rural1--0-sw"
+            raise UsageError(f"simbench has no grid {code!r} ({type(e).__name__}); {hint}") from None
+    try:
+        import pandapower.networks as pn
+    except ImportError:
+        raise UsageError("dvf import needs pandapower: pip install '.[grids]' (or pip install pandapower)") from None
+    make = getattr(pn, network, None)
+    if not callable(make) or network.startswith("_"):
+        raise UsageError(f"pandapower.networks has no network {network!r}; try case33bw")
+    return make()
+
+
 def cmd_import(args: argparse.Namespace) -> int:
     """Write a real feeder from pandapower's networks as a grid (the optional extra `grids`)."""
     from plant import feeders, generate
     from plant.grid import grid_from_dict
 
-    try:
-        import pandapower.networks as pn
-    except ImportError:
-        raise UsageError("dvf import needs pandapower: pip install '.[grids]' (or pip install pandapower)") from None
-    make = getattr(pn, args.network, None)
-    if not callable(make) or args.network.startswith("_"):
-        raise UsageError(f"pandapower.networks has no network {args.network!r}; try case33bw")
-    f = feeders.from_pandapower(make(), args.name or args.network)
+    net = _network(args.network)
+    f = feeders.from_pandapower(net, args.name or args.network)
     doc = feeders.feeder_doc(f, args.v_des_pu)
     g = grid_from_dict(doc)
     b = generate.baselines(g, restarts=args.restarts)
-    text = generate.to_toml(doc, [*feeders.header(f, args.v_des_pu), "", *generate.baseline_lines(g, b)])
+    text = generate.to_toml(doc, [*feeders.header(f, args.v_des_pu, args.network), "", *generate.baseline_lines(g, b)])
     out = _write_grid(args.out, g.name, text)
     print(f"wrote {out}: grid {g.name}, {g.n_dist} distributors, {g.n_city} cities, {g.n_lines} lines; cost per "
           f"step: all-minimum {b.all_min:.3f}, greedy {b.greedy:.1f}, random {b.random_mean:.1f}")
@@ -191,7 +211,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_gen)
 
     p = sub.add_parser("import", help="a real feeder from pandapower's networks as a grid (pip install '.[grids]')")
-    p.add_argument("--network", default="case33bw", help="a function of pandapower.networks (default case33bw)")
+    p.add_argument("--network", default="case33bw", help="a function of pandapower.networks, or simbench:CODE for a "
+                   "SimBench grid below its substation, e.g. simbench:1-LV-rural1--0-sw (default case33bw)")
     p.add_argument("--v-des-pu", dest="v_des_pu", type=float, default=0.95,
                    help="the voltage every city wants, as a fraction of nominal (default 0.95)")
     p.add_argument("--name", help="grid name (default: the network's)")

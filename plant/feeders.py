@@ -95,10 +95,11 @@ def _r(x: float) -> float:
     return float(f"{x:.12g}")
 
 
-def header(f: Feeder, v_des_pu: float) -> list[str]:
+def header(f: Feeder, v_des_pu: float, network: str | None = None) -> list[str]:
     """The mapping, said in the file itself."""
+    how = f"--network {network or f.name}" + (f" --name {f.name}" if network and network != f.name else "")
     return [
-        f"Feeder {f.name} imported by `dvf import --network {f.name} --v-des-pu {v_des_pu:g}`; edit the importer, "
+        f"Feeder {f.name} imported by `dvf import {how} --v-des-pu {v_des_pu:g}`; edit the importer, "
         f"not this file.",
         "Mapping (plant/feeders.py): the external grid is provider P0 at vm_pu x 100 V; bus k is distributor Dk;",
         f"the loads of bus k are city Ck, R = V_n^2 / P at nominal voltage, wanting {v_des_pu:g} x 100 V, on a line",
@@ -109,22 +110,64 @@ def header(f: Feeder, v_des_pu: float) -> list[str]:
     ]
 
 
+def _substation(net, name: str, ext: tuple[tuple[int, float], ...]) -> tuple[float, set[int], list]:
+    """(feeder kV, buses kept, the transformer as lines) of a network below at most one substation transformer.
+
+    A two-winding transformer fed at its high-voltage bus by the external grid is a line from that
+    bus to its low-voltage bus: its resistance is the short-circuit resistance referred to the low
+    side, vkr_percent / 100 x V_lv^2 / S_n (per parallel unit). Only the feeder below it is kept.
+    """
+    trafos = [r for r in getattr(net, "trafo", net.bus.iloc[:0]).itertuples() if r.in_service]
+    if len(getattr(net, "trafo3w", [])):
+        raise GridError(f"{name}: has three-winding transformers; the importer maps a feeder below one "
+                        f"two-winding substation transformer")
+    if not trafos:
+        vn = sorted(set(float(v) for v in net.bus.vn_kv))
+        if len(vn) != 1:
+            raise GridError(f"{name}: buses at {vn} kV and no transformer; the importer maps one voltage level")
+        return vn[0], {int(b) for b in net.bus.index}, []
+    if len(trafos) > 1:
+        raise GridError(f"{name}: {len(trafos)} transformers; the importer maps a feeder below one substation "
+                        f"transformer")
+    t = trafos[0]
+    if len(ext) != 1 or ext[0][0] != int(t.hv_bus):
+        raise GridError(f"{name}: the external grid is not at the transformer's high-voltage bus; the importer "
+                        f"maps a feeder below its substation")
+    vn_lv = float(t.vn_lv_kv)
+    keep = {int(b) for b, v in zip(net.bus.index, net.bus.vn_kv, strict=True) if abs(float(v) - vn_lv) < 1e-9}
+    r = float(t.vkr_percent) / 100.0 * vn_lv**2 / float(t.sn_mva) / float(getattr(t, "parallel", 1))
+    return vn_lv, keep | {int(t.hv_bus)}, [(int(t.hv_bus), int(t.lv_bus), r)]
+
+
+def _open_lines(net) -> set[int]:
+    """Lines an open bus-line switch disconnects."""
+    sw = getattr(net, "switch", None)
+    if sw is None or not len(sw):
+        return set()
+    return {int(r.element) for r in sw.itertuples() if r.et == "l" and not bool(r.closed)}
+
+
 def from_pandapower(net, name: str) -> Feeder:
-    """A Feeder out of a pandapower network (only its tables are read; pandapower itself is not imported here)."""
-    if len(getattr(net, "trafo", [])) or len(getattr(net, "trafo3w", [])):
-        raise GridError(f"{name}: has transformers; the importer maps one voltage level (a feeder below its "
-                        f"substation)")
-    vn = sorted(set(float(v) for v in net.bus.vn_kv))
-    if len(vn) != 1:
-        raise GridError(f"{name}: buses at {vn} kV; the importer maps one voltage level")
-    lines, dropped = [], 0
-    for row in net.line.itertuples():
-        if not row.in_service:
+    """A Feeder out of a pandapower network (only its tables are read; pandapower itself is not imported here).
+
+    Networks of one voltage level, or a feeder below one substation transformer (SimBench's grids).
+    """
+    ext = tuple((int(r.bus), float(r.vm_pu)) for r in net.ext_grid.itertuples() if r.in_service)
+    vn, keep, lines = _substation(net, name, ext)
+    opened, dropped = _open_lines(net), 0
+    for row in net.line.itertuples(index=True):
+        if not row.in_service or row.Index in opened:
             dropped += 1
             continue
-        lines.append((int(row.from_bus), int(row.to_bus),
-                      float(row.r_ohm_per_km) * float(row.length_km) / float(row.parallel)))
-    loads = tuple((int(r.bus), float(r.p_mw) * float(r.scaling)) for r in net.load.itertuples() if r.in_service)
-    ext = tuple((int(r.bus), float(r.vm_pu)) for r in net.ext_grid.itertuples() if r.in_service)
-    return Feeder(name, vn[0], tuple(int(b) for b in net.bus.index), tuple(lines), loads, ext,
-                  f"{dropped} line(s) out of service (open tie switches)" if dropped else "")
+        if int(row.from_bus) in keep and int(row.to_bus) in keep:
+            lines.append((int(row.from_bus), int(row.to_bus),
+                          float(row.r_ohm_per_km) * float(row.length_km) / float(row.parallel)))
+    loads = tuple((int(r.bus), float(r.p_mw) * float(r.scaling)) for r in net.load.itertuples()
+                  if r.in_service and int(r.bus) in keep)
+    left = [f"{dropped} line(s) out of service (open tie switches)"] if dropped else []
+    if lines and len(lines) > len(net.line) - dropped:
+        left.append("the transformer's high-voltage side (its short-circuit resistance is the provider's line)")
+    n_sgen = sum(1 for r in getattr(net, "sgen", net.bus.iloc[:0]).itertuples() if r.in_service)
+    if n_sgen:
+        left.append(f"{n_sgen} static generator(s) (the model's only sources are providers)")
+    return Feeder(name, vn, tuple(sorted(keep)), tuple(lines), loads, ext, "; ".join(left))

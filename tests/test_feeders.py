@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import subprocess
 
 import numpy as np
@@ -63,3 +64,62 @@ def test_feeders_the_importer_cannot_map_are_one_line():
                        timeout=120)
     assert p.returncode == 2 and p.stderr.strip() == ("dvf import: error: pandapower.networks has no network "
                                                       "'no_such_feeder'; try case33bw")
+
+
+SIMBENCH_CODE = "1-LV-rural1--0-sw"
+
+
+def test_the_shipped_simbench_grid_is_what_dvf_import_writes(tmp_path):
+    pytest.importorskip("simbench", reason="the SimBench grid needs the `grids` extra (simbench)")
+    out = tmp_path / "sb.toml"
+    p = subprocess.run([*DVF, "import", "--network", f"simbench:{SIMBENCH_CODE}", "--name", "sb-lv-rural1",
+                        "--v-des-pu", "1.004", "--out", str(out)], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert out.read_text() == (ROOT / "configs" / "grids" / "sb-lv-rural1.toml").read_text()
+
+
+def test_a_feeder_below_its_transformer_solves_like_an_independent_nodal_model():
+    """The SimBench LV grid: the transformer is a line of its short-circuit resistance from the 20 kV bus."""
+    sb = pytest.importorskip("simbench", reason="the SimBench grid needs the `grids` extra (simbench)")
+    net = sb.get_simbench_net(SIMBENCH_CODE)
+    g = load_grid("sb-lv-rural1")
+    (t,) = list(net.trafo.itertuples())
+    lv = [int(b) for b, v in zip(net.bus.index, net.bus.vn_kv, strict=True) if v == t.vn_lv_kv]
+    assert (g.n_dist, g.n_city, g.n_prov) == (len(lv), len(net.load), 1)
+    assert g.n_lines == 1 + len(net.line) + len(net.load)
+    vn = float(t.vn_lv_kv)
+    idx = {b: k for k, b in enumerate(lv)}
+    gm = np.zeros((len(lv), len(lv)))
+    rhs = np.zeros(len(lv))
+    for r in net.line.itertuples():
+        a, b, cond = idx[int(r.from_bus)], idx[int(r.to_bus)], 1.0 / (r.r_ohm_per_km * r.length_km / r.parallel)
+        gm[a, a] += cond
+        gm[b, b] += cond
+        gm[a, b] -= cond
+        gm[b, a] -= cond
+    c_t = 1.0 / (t.vkr_percent / 100 * vn**2 / t.sn_mva)
+    gm[idx[int(t.lv_bus)], idx[int(t.lv_bus)]] += c_t
+    rhs[idx[int(t.lv_bus)]] = c_t * float(net.ext_grid.vm_pu.iloc[0])
+    for r in net.load.itertuples():
+        gm[idx[int(r.bus)], idx[int(r.bus)]] += 1.0 / ((vn**2 / r.p_mw) * (1 + feeders.CITY_LINE_SHARE))
+    v_pu = np.linalg.solve(gm, rhs)
+    ours = physics.solve(physics.circuit(g), np.zeros((1, g.n_lines), dtype=np.int64))[0]
+    for bus in lv:
+        assert abs(ours[g.node_index(f"D{bus}")] / 100.0 - v_pu[idx[bus]]) < 1e-9
+
+
+def test_networks_the_importer_cannot_map_below_a_substation_are_one_line():
+    sb = pytest.importorskip("simbench", reason="the SimBench grid needs the `grids` extra (simbench)")
+    net = sb.get_simbench_net(SIMBENCH_CODE)
+    two = copy.deepcopy(net)
+    two.trafo = two.trafo.loc[two.trafo.index.repeat(2)].reset_index(drop=True)
+    with pytest.raises(GridError, match="2 transformers"):
+        feeders.from_pandapower(two, "two")
+    moved = copy.deepcopy(net)
+    moved.ext_grid.loc[:, "bus"] = int(moved.trafo.lv_bus.iloc[0])
+    with pytest.raises(GridError, match="not at the transformer's high-voltage bus"):
+        feeders.from_pandapower(moved, "moved")
+    p = subprocess.run([*DVF, "import", "--network", "simbench:no-such-grid"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
+    assert p.returncode == 2 and p.stderr.startswith("dvf import: error: simbench has no grid 'no-such-grid'")
