@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from dvf import wire
-from dvf.config import PAPER, ExperimentConfig, RunConfig, check_algorithm, load_experiment
+from dvf.config import PAPER, ExperimentConfig, RunConfig, check_algorithm, load_experiment, start_timeout_s
 from dvf.errors import UsageError
 from dvf.transport import TransportConfig
 from plant.grid import load_grid
@@ -56,8 +56,9 @@ def add_run(p: argparse.ArgumentParser, grid_required: bool = True) -> None:
     p.add_argument("--run-id", dest="run_id", help="key prefix dvf/<run-id>/ (default GRID-ALGORITHM-sSEED-tTRIAL)")
     p.add_argument("--tick-timeout", dest="tick_timeout", type=float, default=5.0,
                    help="seconds a tick waits for a missing message before treating its sender as holding (default 5)")
-    p.add_argument("--start-timeout", dest="start_timeout", type=float, default=60.0,
-                   help="seconds the orchestrator waits for every process to be ready (default 60)")
+    p.add_argument("--start-timeout", dest="start_timeout", type=float, default=None,
+                   help="seconds the orchestrator waits for every process to be ready (default 60 plus 0.5 per "
+                   "process of the grid: 93 s for 64 distributors)")
     p.add_argument("--checkpoint-dir", dest="checkpoint_dir",
                    help="checkpoint directory; a node restores its table from it on start (dvf up: OUT/checkpoints)")
     p.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=CHECKPOINT_EVERY,
@@ -81,7 +82,8 @@ def run_config(args: argparse.Namespace) -> RunConfig:
     if args.recovery == "exact" and args.checkpoint_every == 0:
         raise UsageError("--recovery exact rolls back to periodic checkpoints: give --checkpoint-every > 0")
     rc = RunConfig.of(grid, args.algorithm, args.trial, cfg, args.run_id, tick_timeout_s=args.tick_timeout,
-                      start_timeout_s=args.start_timeout, checkpoint_dir=args.checkpoint_dir,
+                      start_timeout_s=(start_timeout_s(grid.n_dist) if args.start_timeout is None
+                                       else args.start_timeout), checkpoint_dir=args.checkpoint_dir,
                       checkpoint_every=args.checkpoint_every, recovery=args.recovery)
     check_run_id(rc.run_id)
     return rc

@@ -539,3 +539,18 @@ def test_the_signal_tests_pass_with_both_cores_busy():
             b.wait(timeout=10)
     assert p.returncode == 0, p.stdout[-4000:]
     assert " passed" in p.stdout and "deselected" in p.stdout, p.stdout[-2000:]
+
+
+def test_the_default_start_timeout_grows_with_the_grid_and_a_given_one_is_kept():
+    import argparse
+
+    from apps import flags
+
+    def rc(*argv):
+        p = argparse.ArgumentParser()
+        flags.add_run(p)
+        return flags.run_config(p.parse_args(["--grid", *argv]))
+
+    assert rc("B").start_timeout_s == 60.0 + 0.5 * (4 + 2)
+    assert rc("case33bw").start_timeout_s == 60.0 + 0.5 * (32 + 2)
+    assert rc("B", "--start-timeout", "7").start_timeout_s == 7.0
