@@ -92,6 +92,10 @@ class TabularAgents:
             return ql.act_from_rows(ql.sparse_q_rows(self.sparse, self.layout, s), self.layout, eps, u[0], u[1], u[2])
         return ql.act(self.q, self.layout, s, eps, u[0], u[1], u[2])
 
+    def explores(self, tick: int) -> np.ndarray:
+        """(B, N) whether each node's action at `tick` is a random one (epsilon-greedy's draw), not greedy."""
+        return self._draws(tick)[0] < self.timeline.epsilon(tick)
+
     def values(self, s: np.ndarray) -> np.ndarray:
         """(B, N) V(s) = max_a Q[s, a]."""
         if self.sparse is not None:

@@ -22,7 +22,8 @@ def diagnose(grid: Grid, cfg: ExperimentConfig, algorithm: str, trials, best_lev
     updated = np.zeros((len(trials), lay.total), dtype=bool)
     state_visits = np.zeros((len(trials), lay.states_total), dtype=np.int64)
     n_eval = p.eval_steps
-    never = np.zeros((len(trials), grid.n_dist))
+    never = np.zeros((len(trials), grid.n_dist))  # greedy choices on entries never updated
+    n_greedy = np.zeros((len(trials), grid.n_dist))
     v_sum = np.zeros((len(trials), grid.n_dist))
     r_sum = np.zeros((len(trials), grid.n_dist))
     at_best = np.zeros((len(trials), grid.n_lines))
@@ -34,7 +35,9 @@ def diagnose(grid: Grid, cfg: ExperimentConfig, algorithm: str, trials, best_lev
             updated[b_idx, flat] = True
             np.add.at(state_visits, (b_idx, lay.state_offset + s), 1)
         else:
-            never += ~updated[b_idx, flat]
+            greedy = ~e.agents.explores(t)
+            n_greedy += greedy
+            never += greedy & ~updated[b_idx, flat]
             v_sum += e.agents.values(s)
         e.step()
         if t >= p.learn_steps:
@@ -53,7 +56,7 @@ def diagnose(grid: Grid, cfg: ExperimentConfig, algorithm: str, trials, best_lev
                 "states_visited": int((visits > 0).sum()),
                 "entries_updated": int(updated[k, lo : lo + n_s * n_a].sum()),
                 "visits_per_visited_state": float(visits[visits > 0].mean()) if (visits > 0).any() else 0.0,
-                "eval_never_updated_share": float(never[k, i] / max(n_eval, 1)),
+                "eval_greedy_never_updated_share": float(never[k, i] / max(n_greedy[k, i], 1)),
                 "eval_value_mean": float(v_sum[k, i] / max(n_eval, 1)),
                 "eval_reward_mean": float(r_sum[k, i] / max(n_eval, 1)),
                 "lines": lines,

@@ -116,7 +116,8 @@ def _node_rows(group: list[dict], label: str, lines: list[list[str]], best: list
         lines_s = ", ".join(f"{'-'.join(lines[x])}@{best[x]} {s:.0%}" for x, s in zip(n0["lines"], at, strict=True))
         out.append(f"| {label} | {n0['node']} | {n0['states']} x {n0['actions']} | {m('states_visited'):.0f} | "
                    f"{m('entries_updated'):.0f} | {m('visits_per_visited_state'):.0f} | "
-                   f"{m('eval_never_updated_share'):.1%} | {m('eval_value_mean'):.1f} | {m('eval_reward_mean'):.2f} | "
+                   f"{m('eval_greedy_never_updated_share'):.1%} | {m('eval_value_mean'):.1f} | "
+                   f"{m('eval_reward_mean'):.2f} | "
                    f"{lines_s} |")
     return out
 
@@ -136,11 +137,11 @@ def section_c(plan, diag: dict, abl: dict, table: list[dict], cmd: str) -> list[
            "weighing only the neighbours (learning.f_self_weight = 0) halves instead of thirds it per hop, "
            "and should bring the corridor's lines to the oracle's levels more often and lower the cost.", "",
            f"Per node, the mean over the {len(good)} better and {len(bad)} worse trials (split at the median "
-           "evaluation cost): visits while learning, and in evaluation the share of choices that fell on a Q "
-           "entry never updated, the mean V of the states held, the mean reward, and per line (ends @ the "
+           "evaluation cost): visits while learning, and in evaluation the share of greedy choices that fell "
+           "on a Q entry never updated, the mean V of the states held, the mean reward, and per line (ends @ the "
            "oracle's level) the share of evaluation ticks it was at that level.", "",
            "| trials | node | states x actions | states visited | entries updated | visits per visited state | "
-           "eval choices on never-updated entries | mean V | mean reward | lines at the oracle's level |",
+           "greedy eval choices on never-updated entries | mean V | mean reward | lines at the oracle's level |",
            "|---|---|---|---|---|---|---|---|---|---|"]
     lines, best = diag["lines"], diag["best_level"]
     cost = lambda g: _ci([t["eval_avg_cost"] for t in g])  # noqa: E731
@@ -152,7 +153,7 @@ def section_c(plan, diag: dict, abl: dict, table: list[dict], cmd: str) -> list[
     def corridor_at_best(trials):
         return float(np.mean([np.mean(t["nodes"][i]["eval_at_best_share"]) for t in trials for i in corridor]))
 
-    never = float(np.mean([n["eval_never_updated_share"] for t in base for n in t["nodes"]]))
+    never = float(np.mean([n["eval_greedy_never_updated_share"] for t in base for n in t["nodes"]]))
     m_base, h_base = mean_ci95([t["eval_avg_cost"] for t in base])
     m_int, h_int = mean_ci95([t["eval_avg_cost"] for t in inter])
     apart = h_base is not None and h_int is not None and m_int + h_int < m_base - h_base
@@ -164,8 +165,10 @@ def section_c(plan, diag: dict, abl: dict, table: list[dict], cmd: str) -> list[
     glob = np.mean(_cell(table, "C", "global", e1))
     held = m_int < m_base and corridor_at_best(inter) > corridor_at_best(base)
     out += ["", f"Table: `{cmd}` (stage 3).", "",
-            f"* Untried actions are not the cause: {never:.1%} of all evaluation choices fell on a never-updated "
-            "entry.",
+            f"* {never:.1%} of the greedy evaluation choices (mean over nodes) fell on a never-updated entry: "
+            + ("too few for untried actions that look best (tables start at 0, every reward is <= 0) to be "
+               "the cause." if never < 0.05 else "enough for untried actions, which look best from a table at 0, "
+                                                 "to matter."),
             f"* The corridor's lines (D2, D3, D4) sit at the oracle's level {corridor_at_best(good):.0%} of the "
             f"time in the better trials and {corridor_at_best(bad):.0%} in the worse ones.",
             f"* The east's shortfall fades along the chain of values: mean V held in evaluation, east to west, "

@@ -217,3 +217,20 @@ def test_a_distributed_run_with_every_ablation_equals_the_engine(tmp_path):
     cfg = dataclasses.replace(load_experiment(overrides=sets),
                               protocol=ProtocolConfig(episode_steps=100, learn_steps=900, eval_steps=300))
     assert read_summary(tmp_path)["runs"][0]["cost_series_sha256"] == cost_sha256(engine_run("B", "dvf", cfg)[0])
+
+
+def test_the_diagnosis_steps_the_engine_unchanged_and_counts_within_bounds():
+    from studies.diagnose import diagnose
+
+    cfg = steps_cfg(1500, 600)
+    g = load_grid("B")
+    (res,) = diagnose(g, cfg, "dvf", [0], (0,) * g.n_lines)
+    cost, e = engine_run("B", "dvf", cfg)
+    assert res["eval_avg_cost"] == pytest.approx(cost[1500:].mean(), abs=1e-12)
+    for i, n in enumerate(res["nodes"]):
+        lo, size = e.agents.layout.offset[i], n["states"] * n["actions"]
+        # An entry of the learned table differs from 0 only if it was updated (rewards are <= 0, so a
+        # target of exactly 0 is the only way an updated entry can stay at 0).
+        assert n["entries_updated"] >= int((e.agents.q[0, lo : lo + size] != 0).sum())
+        assert 0 < n["states_visited"] <= n["states"] and 0 <= n["eval_greedy_never_updated_share"] <= 1
+        assert all(0 <= x <= 1 for x in n["eval_at_best_share"])
