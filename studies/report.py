@@ -186,7 +186,7 @@ def section_c(plan, diag: dict, abl: dict, table: list[dict], cmd: str) -> list[
     return out + [""]
 
 
-def section_ablations(plan, table: list[dict], abl: dict, cmd: str) -> list[str]:
+def section_ablations(plan, table: list[dict], abl: dict, img: Path, cmd: str) -> list[str]:
     """Table 1 under each ablation, with ranks against the paper's."""
     from studies.pipeline import ABLATIONS, PAPER_RANKS
 
@@ -211,13 +211,41 @@ def section_ablations(plan, table: list[dict], abl: dict, cmd: str) -> list[str]
             what = ""
         matches[name] = ok
     best = max(matches, key=matches.get)
-    out += ["", f"Table: `{cmd}` (stage 4).", "",
+    _plot_ablations(plan, {"default": table, **abl}, img)
+    out += ["", f"Table: `{cmd}` (stage 4).", "", "![Table 1 under each ablation](img/study_ablations.png)", "",
+            f"Figure 3: `{cmd}` (stage 4). Mean evaluation cost and 95 % CI per variant, grid and algorithm.", "",
             "Grids whose ranks are the paper's, per variant: "
             + ", ".join(f"{n} {k}/4" for n, k in matches.items()) + ".",
             (f"**{best}** reproduces the paper's ranks on all four grids." if matches[best] == 4 else
              f"No variant reproduces the paper's ranks on all four grids (the most: {best}, {matches[best]}/4), "
              "so no preset of them ships: every reading here leaves at least one grid ranked otherwise."), ""]
     return out
+
+
+def _plot_ablations(plan, by_variant: dict[str, list[dict]], img: Path) -> None:
+    """Figure 3: every variant's four algorithms on each grid, mean and CI, log scale."""
+    from studies.pipeline import PAPER_RANKS
+
+    e1 = f"{plan.eval_epsilons[0]:g}"
+    plt = _plt()
+    names = list(by_variant)
+    fig, axes = plt.subplots(len(PAPER_RANKS), 1, figsize=(9.0, 2.4 * len(PAPER_RANKS)), sharex=True)
+    x = np.arange(len(names))
+    for ax, g in zip(axes, PAPER_RANKS, strict=True):
+        for k, a in enumerate(ALGORITHMS):
+            stats = [mean_ci95(_cell(rows, g, a, e1)) for rows in by_variant.values()]
+            m = np.array([s[0] for s in stats])
+            h = np.array([s[1] or 0.0 for s in stats])
+            ax.errorbar(x + (k - 1.5) * 0.15, m, yerr=np.minimum(h, m * 0.999), fmt="o", ms=3, capsize=2,
+                        label=NAMES[a])
+        ax.set_yscale("log")
+        ax.set_ylabel(f"grid {g}")
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=4)
+    axes[-1].set_xticks(x, names, rotation=30, ha="right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(img / "study_ablations.png", dpi=110)
+    plt.close(fig)
 
 
 def section_audit(plan, rows: list[dict], img: Path, cmd: str) -> list[str]:
@@ -312,7 +340,7 @@ def write_report(out: Path, plan, quick: bool, floors: dict, table: list[dict], 
             f"learning and {p.eval_steps} evaluation ticks, episodes of {p.episode_steps} ticks, seed {p.seed}. "
             "Every number below is in OUT/cache as JSON; every table and figure names the stage that made it.", "",
             *section_cost(plan, floors, table, img, cmd), *section_c(plan, diag, abl, table, cmd),
-            *section_ablations(plan, table, abl, cmd), *section_audit(plan, aud, img, cmd)]
+            *section_ablations(plan, table, abl, img, cmd), *section_audit(plan, aud, img, cmd)]
     path = out / "study.md"
     path.write_text("\n".join(text) + "\n")
     return path
