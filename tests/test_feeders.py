@@ -69,6 +69,13 @@ def test_feeders_the_importer_cannot_map_are_one_line():
 SIMBENCH_CODE = "1-LV-rural1--0-sw"
 
 
+@pytest.fixture(scope="module")
+def simbench_net():
+    sb = pytest.importorskip("simbench", reason="the SimBench grid needs the `grids` extra (simbench)")
+    return sb.get_simbench_net(SIMBENCH_CODE)  # about 8 s: read once
+
+
+@pytest.mark.slow  # simbench's start-up and the oracle's search: about 15 s
 def test_the_shipped_simbench_grid_is_what_dvf_import_writes(tmp_path):
     pytest.importorskip("simbench", reason="the SimBench grid needs the `grids` extra (simbench)")
     out = tmp_path / "sb.toml"
@@ -79,10 +86,9 @@ def test_the_shipped_simbench_grid_is_what_dvf_import_writes(tmp_path):
     assert out.read_text() == (ROOT / "configs" / "grids" / "sb-lv-rural1.toml").read_text()
 
 
-def test_a_feeder_below_its_transformer_solves_like_an_independent_nodal_model():
+def test_a_feeder_below_its_transformer_solves_like_an_independent_nodal_model(simbench_net):
     """The SimBench LV grid: the transformer is a line of its short-circuit resistance from the 20 kV bus."""
-    sb = pytest.importorskip("simbench", reason="the SimBench grid needs the `grids` extra (simbench)")
-    net = sb.get_simbench_net(SIMBENCH_CODE)
+    net = simbench_net
     g = load_grid("sb-lv-rural1")
     (t,) = list(net.trafo.itertuples())
     lv = [int(b) for b, v in zip(net.bus.index, net.bus.vn_kv, strict=True) if v == t.vn_lv_kv]
@@ -109,9 +115,8 @@ def test_a_feeder_below_its_transformer_solves_like_an_independent_nodal_model()
         assert abs(ours[g.node_index(f"D{bus}")] / 100.0 - v_pu[idx[bus]]) < 1e-9
 
 
-def test_networks_the_importer_cannot_map_below_a_substation_are_one_line():
-    sb = pytest.importorskip("simbench", reason="the SimBench grid needs the `grids` extra (simbench)")
-    net = sb.get_simbench_net(SIMBENCH_CODE)
+def test_networks_the_importer_cannot_map_below_a_substation_are_one_line(simbench_net):
+    net = simbench_net
     two = copy.deepcopy(net)
     two.trafo = two.trafo.loc[two.trafo.index.repeat(2)].reset_index(drop=True)
     with pytest.raises(GridError, match="2 transformers"):
