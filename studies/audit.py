@@ -60,3 +60,12 @@ def spearman(x, y) -> tuple[float, float]:
         return math.nan, math.nan
     r = stats.spearmanr(x, y)
     return float(r.statistic), float(r.pvalue)
+
+
+def welch_p(a, b) -> float:
+    """Two-sided p-value of Welch's t-test that two samples have the same mean (nan with fewer than 2 each)."""
+    from scipy import stats
+
+    if len(a) < 2 or len(b) < 2:
+        return math.nan
+    return float(stats.ttest_ind(a, b, equal_var=False).pvalue)

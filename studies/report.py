@@ -157,6 +157,7 @@ def section_c(plan, diag: dict, abl: dict, table: list[dict], cmd: str) -> list[
     m_base, h_base = mean_ci95([t["eval_avg_cost"] for t in base])
     m_int, h_int = mean_ci95([t["eval_avg_cost"] for t in inter])
     apart = h_base is not None and h_int is not None and m_int + h_int < m_base - h_base
+    p_welch = audit.welch_p([t["eval_avg_cost"] for t in base], [t["eval_avg_cost"] for t in inter])
     names = [n["node"] for n in base[0]["nodes"]]
 
     def chain(trials):
@@ -176,7 +177,8 @@ def section_c(plan, diag: dict, abl: dict, table: list[dict], cmd: str) -> list[
             f"* **Intervention**: with F weighing only the neighbours the cost on C is {cost(inter)} against "
             f"{cost(base)} (global reward {glob:.2f}); the corridor's lines sit at the oracle's level "
             f"{corridor_at_best(inter):.0%} of the time against {corridor_at_best(base):.0%}"
-            + (" (the two cost intervals do not overlap)" if apart else " (the two cost intervals overlap)")
+            + (" (the two cost intervals do not overlap" if apart else " (the two cost intervals overlap")
+            + f"; Welch's t-test p = {p_welch:.2g})"
             + ". The hypothesis " + ("holds: both move the predicted way." if held else "does not hold up: they do "
                                      "not both move the predicted way."), ""]
     fs = abl.get("f-self-0")
@@ -271,7 +273,10 @@ def section_audit(plan, rows: list[dict], img: Path, cmd: str) -> list[str]:
             verdicts.append((fam, a, lo, hi))
         best, _, _ = _wins(rs, lambda r: min(r["cost"], key=r["cost"].get) == "dvf")
         out.append(f"| {fam} | {len(rs)} | " + " | ".join(cells) + f" | {best} |")
-    out += ["", f"Table: `{cmd}` (stage 5).", "",
+    firsts = {a: sum(min(r["cost"], key=r["cost"].get) == a for r in rows) for a in ALGORITHMS}
+    out += ["", "Lowest cost of the four, grids won by each: "
+            + ", ".join(f"{NAMES[a]} {firsts[a]}" for a in sorted(firsts, key=firsts.get, reverse=True)) + ".",
+            "", f"Table: `{cmd}` (stage 5).", "",
             "How the margin (other - dvf) / max(other, dvf), positive where dvf costs less, follows each feature: "
             "Spearman's rank correlation over all grids (p-value).", "",
             "| feature | " + " | ".join(f"vs {NAMES[a]}" for a in others) + " |", "|---|" + "---|" * len(others)]
@@ -336,7 +341,8 @@ def write_report(out: Path, plan, quick: bool, floors: dict, table: list[dict], 
     p = plan.protocol
     text = ["# Study: where distributed value functions win and lose, and why", "",
             f"Written by `{cmd}` in {wall_s / 60:,.1f} min on this machine (stages already cached are not "
-            f"rerun; the full study from nothing takes about 70 min on 2 cores). Protocol: {p.learn_steps} "
+            f"rerun; the full study from nothing took 63 min on this project's 2-core machine: Table 1 4 min, "
+            f"the diagnosis 1 min, the ablations 14 min, the audit 44 min). Protocol: {p.learn_steps} "
             f"learning and {p.eval_steps} evaluation ticks, episodes of {p.episode_steps} ticks, seed {p.seed}. "
             "Every number below is in OUT/cache as JSON; every table and figure names the stage that made it.", "",
             *section_cost(plan, floors, table, img, cmd), *section_c(plan, diag, abl, table, cmd),
