@@ -340,9 +340,9 @@ def write_report(out: Path, plan, quick: bool, floors: dict, table: list[dict], 
     cmd = f"dvf study{' --quick' if quick else ''} --out DIR"
     p = plan.protocol
     text = ["# Study: where distributed value functions win and lose, and why", "",
-            f"Written by `{cmd}` in {wall_s / 60:,.1f} min on this machine (stages already cached are not "
-            f"rerun; the full study from nothing took 63 min on this project's 2-core machine: Table 1 4 min, "
-            f"the diagnosis 1 min, the ablations 14 min, the audit 44 min). Protocol: {p.learn_steps} "
+            f"Written by `{cmd}` (this call: {wall_s / 60:,.1f} min; stages already in OUT/cache are not rerun). "
+            "The full study from nothing took 63 min on this project's 2-core machine: Table 1 4 min, "
+            f"the diagnosis 1 min, the ablations 14 min, the audit 44 min. Protocol: {p.learn_steps} "
             f"learning and {p.eval_steps} evaluation ticks, episodes of {p.episode_steps} ticks, seed {p.seed}. "
             "Every number below is in OUT/cache as JSON; every table and figure names the stage that made it.", "",
             *section_cost(plan, floors, table, img, cmd), *section_c(plan, diag, abl, table, cmd),
