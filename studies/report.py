@@ -90,7 +90,7 @@ def section_cost(plan, floors: dict, table: list[dict], img: Path, cmd: str) -> 
     fig.savefig(img / "study_buckets.png", dpi=110)
     plt.close(fig)
     out += ["", "![cost by tick within the episode](img/study_buckets.png)", "",
-            f"Figure 1: `{cmd}` (stage 1). Bars: each algorithm; black marks: the ideal walk.", ""]
+            f"Figure 1: `{cmd}` (stages 1-2). Bars: each algorithm; black marks: the ideal walk.", ""]
     for g, fl in floors.items():
         dvf = np.mean(_cell(table, g, "dvf", e1))
         greedy = np.mean(_cell(table, g, "dvf", e0))
@@ -148,6 +148,17 @@ def section_c(plan, diag: dict, abl: dict, table: list[dict], cmd: str) -> list[
     out += _node_rows(good, f"better ({cost(good)})", lines, best)
     out += _node_rows(bad, f"worse ({cost(bad)})", lines, best)
     out += _node_rows(inter, f"f_self_weight = 0 ({cost(inter)})", lines, best)
+    glob = float(np.mean(_cell(table, "C", "global", e1)))
+    out += ["", f"Table: `{cmd}` (stage 3).", "", *_c_findings(base, inter, good, bad, glob), ""]
+    fs = abl.get("f-self-0")
+    if fs:
+        out.append(f"The ablation of section 3 runs the same change on every grid: grid C's distributed value "
+                   f"function there is {_ci(_cell(fs, 'C', 'dvf', e1))}.")
+    return out + [""]
+
+
+def _c_findings(base: list[dict], inter: list[dict], good: list[dict], bad: list[dict], glob: float) -> list[str]:
+    """The bullets of section 2: untried actions, the corridor, the values' chain, the intervention."""
     corridor = [i for i, n in enumerate(base[0]["nodes"]) if n["node"] in ("D2", "D3", "D4")]
 
     def corridor_at_best(trials):
@@ -163,10 +174,9 @@ def section_c(plan, diag: dict, abl: dict, table: list[dict], cmd: str) -> list[
     def chain(trials):
         return ", ".join(f"{names[i]} {np.mean([t['nodes'][i]['eval_value_mean'] for t in trials]):.1f}"
                          for i in reversed(range(len(names))))
-    glob = np.mean(_cell(table, "C", "global", e1))
     held = m_int < m_base and corridor_at_best(inter) > corridor_at_best(base)
-    out += ["", f"Table: `{cmd}` (stage 3).", "",
-            f"* {never:.1%} of the greedy evaluation choices (mean over nodes) fell on a never-updated entry: "
+    cost = lambda g: _ci([t["eval_avg_cost"] for t in g])  # noqa: E731
+    return [f"* {never:.1%} of the greedy evaluation choices (mean over nodes) fell on a never-updated entry: "
             + ("too few for untried actions that look best (tables start at 0, every reward is <= 0) to be "
                "the cause." if never < 0.05 else "enough for untried actions, which look best from a table at 0, "
                                                  "to matter."),
@@ -180,12 +190,7 @@ def section_c(plan, diag: dict, abl: dict, table: list[dict], cmd: str) -> list[
             + (" (the two cost intervals do not overlap" if apart else " (the two cost intervals overlap")
             + f"; Welch's t-test p = {p_welch:.2g})"
             + ". The hypothesis " + ("holds: both move the predicted way." if held else "does not hold up: they do "
-                                     "not both move the predicted way."), ""]
-    fs = abl.get("f-self-0")
-    if fs:
-        out.append(f"The ablation of section 3 runs the same change on every grid: grid C's distributed value "
-                   f"function there is {_ci(_cell(fs, 'C', 'dvf', e1))}.")
-    return out + [""]
+                                     "not both move the predicted way.")]
 
 
 def section_ablations(plan, table: list[dict], abl: dict, img: Path, cmd: str) -> list[str]:

@@ -7,7 +7,7 @@ from tests.helpers import CHAIN3
 
 
 def test_shipped_grids_load():
-    assert available_grids() == [*PAPER_GRIDS, "case33bw"]
+    assert available_grids() == [*PAPER_GRIDS, "case33bw", "sb-lv-rural1"]
     for name in available_grids():
         g = load_grid(name)
         assert g.n_dist >= 2 and g.n_city >= 1
