@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 from dvf.errors import UsageError
@@ -38,5 +37,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quick", action="store_true", help="the same pipeline small: short runs, 2 trials, "
                    "2 generated grids per family (under a minute); without it about 65 min on 2 cores")
     p.add_argument("--workers", type=int, default=None,
-                   help=f"worker processes (default {min(os.cpu_count() or 1, 8)}, the cores)")
+                   help="worker processes (default: one per core, at most 8)")
     p.set_defaults(func=cmd_study)

@@ -36,6 +36,11 @@ def _job(args) -> tuple[list[RunRecord], np.ndarray]:
     return [record(grid.name, s.algorithm, s.trial, cfg, cost[k]) for k, s in enumerate(specs)], curves
 
 
+def default_workers() -> int:
+    """Worker processes when none is asked for: one per core, at most 8."""
+    return min(os.cpu_count() or 1, 8)
+
+
 def plan(grids, algorithms, trials: int, workers: int) -> list[tuple[str, list[RunSpec]]]:
     """Split the runs into jobs: one per grid, or per part of a grid when cores outnumber grids."""
     parts = max(1, -(-workers // len(grids)))
@@ -53,7 +58,7 @@ def run_experiment(cfg: ExperimentConfig, grids, algorithms, trials: int, worker
 
     `grids` are names or paths; records and curves carry each grid's `name`.
     """
-    workers = workers or min(os.cpu_count() or 1, 8)
+    workers = workers or default_workers()
     jobs = plan(grids, algorithms, trials, workers)
     total = sum(len(s) for _, s in jobs) * cfg.protocol.total_steps
     t0 = time.perf_counter()

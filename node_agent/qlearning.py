@@ -186,7 +186,7 @@ class SparseRows:
         return np.where(self.slot_key[pos] == flat, self.slot_row[pos], -1).reshape(keys.shape)
 
     def read(self, keys: np.ndarray) -> np.ndarray:
-        """(*keys.shape, a_max) float32 rows of the keys, zeros where none was written."""
+        """(*keys.shape, a_max) float32 rows of the keys, the fill where none was written."""
         ids = self.find(keys)
         out = np.full((*keys.shape, self.a_max), self.fill, dtype=np.float32)
         hit = ids >= 0

@@ -9,6 +9,8 @@ The mapping (README "Real feeders"; written into every imported file's header):
   V_n^2 / P, and it wants `v_des_pu` x 100 V; it hangs on a line of its own whose lowest
   resistance is CITY_LINE_SHARE of its load (the feeder has no such line; the city's resistor
   is how its distributor turns it down);
+- below one substation transformer (SimBench's grids), the transformer is the provider's line, of its
+  short-circuit resistance referred to the low side; the high-voltage side and generators are left out;
 - a line's resistance (r_ohm_per_km x length_km / parallel) is its lowest resistor value `r0_ohm`,
   the ladder doubling it per level; lines out of service (open tie switches) are left out;
 - every resistance is scaled by one factor that makes the median city 20 ohm: voltages depend
@@ -153,7 +155,8 @@ def from_pandapower(net, name: str) -> Feeder:
     Networks of one voltage level, or a feeder below one substation transformer (SimBench's grids).
     """
     ext = tuple((int(r.bus), float(r.vm_pu)) for r in net.ext_grid.itertuples() if r.in_service)
-    vn, keep, lines = _substation(net, name, ext)
+    vn, keep, trafo_lines = _substation(net, name, ext)
+    lines = list(trafo_lines)
     opened, dropped = _open_lines(net), 0
     for row in net.line.itertuples(index=True):
         if not row.in_service or row.Index in opened:
@@ -165,7 +168,7 @@ def from_pandapower(net, name: str) -> Feeder:
     loads = tuple((int(r.bus), float(r.p_mw) * float(r.scaling)) for r in net.load.itertuples()
                   if r.in_service and int(r.bus) in keep)
     left = [f"{dropped} line(s) out of service (open tie switches)"] if dropped else []
-    if lines and len(lines) > len(net.line) - dropped:
+    if trafo_lines:
         left.append("the transformer's high-voltage side (its short-circuit resistance is the provider's line)")
     n_sgen = sum(1 for r in getattr(net, "sgen", net.bus.iloc[:0]).itertuples() if r.in_service)
     if n_sgen:

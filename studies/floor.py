@@ -51,15 +51,14 @@ def ideal_walk(grid: Grid, protocol: ProtocolConfig, trials, best_level=None) ->
     best = np.asarray(best_level, dtype=np.int64)
     p = protocol
     sim = PlantSim(grid, p.seed, np.asarray(trials))
-    starts = sorted({p.learn_steps - p.learn_steps % p.episode_steps}
-                    | set(range(-(-p.learn_steps // p.episode_steps) * p.episode_steps, p.total_steps,
-                                p.episode_steps)))
-    cost = np.empty((len(trials), p.total_steps - starts[0]))
-    for t0 in starts:
-        # The first evaluation episode may have started during learning: its levels are that reset's.
+    # Episodes start every episode_steps ticks; the first evaluation tick may fall inside one that
+    # started during learning, whose levels are that reset's.
+    first = p.learn_steps - p.learn_steps % p.episode_steps
+    cost = np.empty((len(trials), p.total_steps - first))
+    for t0 in range(first, p.total_steps, p.episode_steps):
         steps = min(p.episode_steps, p.total_steps - t0)
-        cost[:, t0 - starts[0] : t0 - starts[0] + steps] = walk_costs(grid, sim.reset_levels(t0), best, steps)
-    ev = cost[:, p.learn_steps - starts[0] :]
+        cost[:, t0 - first : t0 - first + steps] = walk_costs(grid, sim.reset_levels(t0), best, steps)
+    ev = cost[:, p.learn_steps - first :]
     b = np.array([bucket_costs(row, p.learn_steps, p.episode_steps) for row in ev])
     return Floor(float(ev.mean()), [float(x) for x in b.mean(axis=0)], tuple(int(x) for x in best),
                  float(oracle.setting_costs(grid, best[None])[0]))

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from dvf.config import ALGORITHMS, ExperimentConfig, ProtocolConfig, load_experiment
+from engine.experiment import default_workers
 from plant import oracle
 from plant.generate import GridSpec, generate
 from plant.grid import PAPER_GRIDS, Grid, load_grid
@@ -130,7 +131,7 @@ def stage_diagnosis(plan: Plan, out: Path, floors: dict) -> dict:
     best = floors["C"]["best_level"]
     res = {"best_level": best, "lines": [[grid.bus_names[int(a)], grid.bus_names[int(b)]]
                                          for a, b in zip(grid.line_a, grid.line_b, strict=True)]}
-    for label, ov in (("dvf", []), ("dvf, f_self_weight = 0", ["learning.f_self_weight=0"])):
+    for label, ov in (("dvf", []), ("dvf, f_self_weight = 0", ABLATIONS["f-self-0"][1])):
         res[label] = diagnose.diagnose(grid, config(plan, ov), "dvf", range(plan.trials), best)
     _write(path, res)
     return res
@@ -188,7 +189,7 @@ def run_study(out: Path, quick: bool, workers: int | None = None) -> Path:
     from studies import report
 
     plan = Plan.quick() if quick else Plan.full()
-    workers = workers or min(os.cpu_count() or 1, 8)
+    workers = workers or default_workers()
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     say = lambda m: print(f"study: {m} ({time.perf_counter() - t0:,.0f} s)", file=sys.stderr, flush=True)  # noqa: E731
