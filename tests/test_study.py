@@ -203,6 +203,7 @@ def test_dvf_study_quick_writes_every_section_and_resumes_from_its_cache(tmp_pat
     assert (out / "study.md").read_text().split("\n", 3)[3] == text.split("\n", 3)[3]
 
 
+@pytest.mark.slow  # the default run is near its 10-minute budget; CI runs the slow tier too
 @pytest.mark.distributed
 @pytest.mark.timeout(300)
 def test_a_distributed_run_with_every_ablation_equals_the_engine(tmp_path):
