@@ -1,17 +1,23 @@
 """Benchmark of the in-process engine on the paper's whole protocol, against a per-run, per-node loop.
 
-Usage: python bench/engine.py [--quick] [--workers 2]
+Usage: python bench/engine.py [--quick] [--workers 2] [--against DIR]
 
 Prints wall time, run-ticks per second and peak memory (all processes) of Table 1's experiment
 (4 grids x 4 algorithms x 10 trials x 120000 ticks by default), then a baseline measured in the
 same run: the same kernels driven one run and one node at a time (as a naive port of the
 distributed node would), on a shorter run, checked to give the same costs, and the speed ratio.
+
+``--against DIR`` first times the same experiment in another checkout (e.g. ``git worktree add
+/tmp/base 44a49d4``), each in a fresh process back to back, and prints the speed ratio and whether
+all 160 cost series are the same bit for bit (their cost_series_sha256).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
 import threading
 import time
@@ -121,12 +127,56 @@ def per_node_loop(grid_name: str, cfg: ExperimentConfig, spec: RunSpec) -> np.nd
     return cost
 
 
+# Table 1 in a fresh process of some checkout (this one or an older one: both layouts are known).
+TABLE_SCRIPT = """
+import json, sys
+try:
+    from engine.experiment import run_experiment
+    from dvf.config import ExperimentConfig, ProtocolConfig, load_experiment
+except ImportError:  # checkouts before the engine/ package (44a49d4 and earlier)
+    from orchestrator.experiment import run_experiment
+    from orchestrator.config import ExperimentConfig, ProtocolConfig, load_experiment
+cfg = load_experiment()
+if sys.argv[2] == "quick":
+    cfg = ExperimentConfig(protocol=ProtocolConfig(learn_steps=6000, eval_steps=6000), learning=cfg.learning)
+recs, _, wall = run_experiment(cfg, cfg.grids, cfg.algorithms, cfg.protocol.trials, workers=int(sys.argv[1]),
+                               show_progress=False)
+print(json.dumps({"wall": wall, "sha": {f"{r.grid}/{r.algorithm}/{r.trial}": r.cost_series_sha256 for r in recs}}))
+"""
+
+
+def table_in(checkout: Path, workers: int, quick: bool) -> dict:
+    """Wall seconds and cost digests of Table 1 run by `checkout`'s code in a fresh process."""
+    env = {**os.environ, "PYTHONPATH": str(checkout)}
+    out = subprocess.run([sys.executable, "-c", TABLE_SCRIPT, str(workers), "quick" if quick else "full"],
+                         cwd=checkout, env=env, capture_output=True, text=True, timeout=3600)
+    if out.returncode != 0:
+        sys.exit(f"bench/engine.py: Table 1 failed in {checkout}: {out.stderr.strip().splitlines()[-1:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def against(base: Path, workers: int, quick: bool) -> None:
+    """Time Table 1 in `base` and here, back to back, and compare their cost series."""
+    here = Path(__file__).resolve().parents[1]
+    old = table_in(base.resolve(), workers, quick)
+    new = table_in(here, workers, quick)
+    same = old["sha"] == new["sha"]
+    print(f"Table 1 ({'quick' if quick else 'full'}, {workers} workers): {base} {old['wall']:.1f} s, "
+          f"this checkout {new['wall']:.1f} s: {old['wall'] / new['wall']:.2f}x faster; "
+          f"cost series of all {len(new['sha'])} runs the same bit for bit: {'yes' if same else 'NO'}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a tenth of the protocol (for a smoke run)")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--baseline-steps", type=int, default=3000)
+    ap.add_argument("--against", type=Path, help="another checkout to time Table 1 in first (back to back)")
     a = ap.parse_args()
+    if a.against is not None:
+        if not (a.against / "plant").is_dir():
+            sys.exit(f"bench/engine.py: {a.against} is no dvf checkout; make one with `git worktree add DIR COMMIT`")
+        against(a.against, a.workers, a.quick)
     cfg = load_experiment()
     if a.quick:
         cfg = ExperimentConfig(protocol=ProtocolConfig(learn_steps=6000, eval_steps=6000), learning=cfg.learning)

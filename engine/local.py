@@ -60,14 +60,9 @@ class LocalEngine:
         self.wr = np.stack([mats[r.algorithm][0] for r in self.runs])
         self.wv = np.stack([mats[r.algorithm][1] for r in self.runs])
         # Large grids: sums over each node's neighbours only (the same terms in the same order).
-        self.w_sparse = None
+        self.w_terms = (ql.DENSE, self.wr), (ql.DENSE, self.wv)
         if self.grid.n_dist >= SPARSE_WEIGHTS_MIN_DIST:
-            self.w_sparse = (ql.sparse_weights(self.wr), ql.sparse_weights(self.wv))
-
-    def _weighted(self, which: int, x: np.ndarray) -> np.ndarray:
-        if self.w_sparse is None:
-            return ql.weighted_sum(self.wr if which == 0 else self.wv, x)
-        return ql.weighted_sum_sparse(*self.w_sparse[which], x)
+            self.w_terms = ql.sparse_weights(self.wr), ql.sparse_weights(self.wv)
 
     def step(self) -> np.ndarray:
         """Run one tick for every run; returns the step costs (B,)."""
@@ -75,9 +70,7 @@ class LocalEngine:
         if t in self._topology_ticks:
             self._set_weights(t)
         self.plant.apply(spaces.requests(self.plant.views, self.a), t)
-        r_t = self.plant.rewards
-        s_tp1 = self.plant.node_states
-        cost = spaces.step_cost(r_t)
+        r_t, s_tp1, cost = self.plant.rewards, self.plant.node_states, self.plant.cost
         self.cost[:, t] = cost
         s_reset = None
         if tl.resets_after(t):
@@ -85,7 +78,7 @@ class LocalEngine:
             s_reset = self.plant.node_states
         a_tp1, v_tp1 = act_and_value(self.agents, t + 1, s_tp1, s_reset, tl.is_final(t + 1))
         if tl.learns(t):
-            self.agents.learn(t, self.s, self.a, self._weighted(0, r_t), self._weighted(1, v_tp1))
+            self.agents.learn_weighted(t, self.s, self.a, self.w_terms[0], r_t, self.w_terms[1], v_tp1)
         if a_tp1 is not None:
             self.s, self.a = s_tp1 if s_reset is None else s_reset, a_tp1
         self.tick = t + 1

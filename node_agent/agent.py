@@ -87,9 +87,9 @@ class TabularAgents:
         u = self._draws(tick)
         eps = self.timeline.epsilon(tick)
         if self.timeline.learning.tie_break == "first":
-            u = (u[0], u[1], np.zeros_like(u[2]))
+            u = (u[0], u[1], np.zeros_like(u[2]))  # always the first tied action
         if self.sparse is not None:
-            return ql.act_from_rows(ql.sparse_q_rows(self.sparse, self.layout, s), self.layout, eps, u[0], u[1], u[2])
+            return ql.sparse_act(self.sparse, self.layout, s, eps, u[0], u[1], u[2])
         return ql.act(self.q, self.layout, s, eps, u[0], u[1], u[2])
 
     def explores(self, tick: int) -> np.ndarray:
@@ -99,7 +99,7 @@ class TabularAgents:
     def values(self, s: np.ndarray) -> np.ndarray:
         """(B, N) V(s) = max_a Q[s, a]."""
         if self.sparse is not None:
-            return ql.sparse_q_rows(self.sparse, self.layout, s).max(axis=-1).astype(np.float32)
+            return ql.sparse_state_values(self.sparse, self.layout, s)
         return ql.state_values(self.q, self.layout, s)
 
     # ---- the tables as a whole (checkpoints, digests) ----------------------------------------------------------
@@ -152,6 +152,19 @@ class TabularAgents:
             lo = self.layout.offset[i] + s_local[k] * self.layout.n_actions[i]
             q[run[k], lo : lo + self.layout.n_actions[i]] = a["rows"][a["ids"][k], : self.layout.n_actions[i]]
         return q
+
+    def learn_weighted(self, tick: int, s: np.ndarray, a: np.ndarray, w_r: tuple[np.ndarray, np.ndarray],
+                       r: np.ndarray, w_v: tuple[np.ndarray, np.ndarray], v: np.ndarray) -> None:
+        """learn() with the terms summed here: weights (ql.DENSE, (B, N, N)) or ql.sparse_weights, rewards, V(x')."""
+        if not self.timeline.learns(tick):
+            return
+        if self.sparse is not None:
+            terms = [ql.weighted_sum(w, x) if idx.size == 0 else ql.weighted_sum_sparse(idx, w, x)
+                     for (idx, w), x in ((w_r, r), (w_v, v))]
+            self.learn(tick, s, a, *terms)
+            return
+        ql.learn(self.q, self.layout, s, a, w_r, r, w_v, v, self.timeline.learning.gamma, self.timeline.alpha(tick),
+                 self.timeline.bootstraps(tick), self.updated)
 
     def learn(self, tick: int, s: np.ndarray, a: np.ndarray, reward_term: np.ndarray,
               value_term: np.ndarray) -> None:

@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dvf.kernel import compiled_for, kernel
+
 
 @dataclass(frozen=True, eq=False)
 class TableLayout:
@@ -45,52 +47,92 @@ def new_tables(layout: TableLayout, n_runs: int, q_init: float = 0.0) -> np.ndar
     return np.full((n_runs, layout.total), q_init, dtype=np.float32)
 
 
-def _row_index(layout: TableLayout, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Flat indices (B, N, A_max) of the Q rows of states s (B, N), and the valid-action mask."""
-    base = layout.offset + s * layout.n_actions  # (B, N)
-    return base[..., None] + layout.action_offset, layout.valid
+@kernel
+def _act(table, row_id, s, offset, n_actions, fill, epsilon, u_explore, u_action, u_tie):
+    """Epsilon-greedy actions and V(s) (B, N) from a dense table (row_id empty) or sparse rows (row_id (B, N)).
+
+    Dense: run b's row of node i is table[b, offset_i + s * A_i :][:A_i]; sparse: table[row_id], or
+    every entry at `fill` where row_id is -1. Ties go to the floor(u_tie * n_tied)-th tied action.
+    """
+    b_sz, n = s.shape
+    a = np.empty((b_sz, n), dtype=np.int64)
+    v = np.empty((b_sz, n), dtype=np.float32)
+    dense = row_id.shape[0] == 0
+    for b in range(b_sz):
+        for i in range(n):
+            n_a = n_actions[i]
+            r = b if dense else row_id[b, i]
+            if r < 0:  # a sparse row never written: all actions tie at the fill
+                best, greedy = fill, min(int(u_tie[b, i] * n_a), n_a - 1)
+            else:
+                # Loops, not array expressions: no temporaries when compiled, and about as fast interpreted.
+                lo = offset[i] + s[b, i] * n_a if dense else 0
+                best, n_tied = table[r, lo], 1
+                for k in range(lo + 1, lo + n_a):
+                    x = table[r, k]
+                    if x > best:
+                        best, n_tied = x, 1
+                    elif x == best:
+                        n_tied += 1
+                pick, greedy = min(int(u_tie[b, i] * n_tied), n_tied - 1), -1
+                for k in range(lo, lo + n_a):
+                    if table[r, k] == best:
+                        if pick == 0:
+                            greedy = k - lo
+                            break
+                        pick -= 1
+            v[b, i] = best
+            a[b, i] = min(int(u_action[b, i] * n_a), n_a - 1) if u_explore[b, i] < epsilon else greedy
+    return a, v
 
 
-def q_rows(q: np.ndarray, layout: TableLayout, s: np.ndarray) -> np.ndarray:
-    """(B, N, A_max) Q values of states s (B, N); actions a node does not have are -inf."""
-    idx, valid = _row_index(layout, s)
-    run_base = (np.arange(q.shape[0]) * q.shape[1])[:, None, None]
-    rows = np.take(q, run_base + idx)
-    return np.where(valid, rows, -np.inf)
-
-
-def state_values(q: np.ndarray, layout: TableLayout, s: np.ndarray) -> np.ndarray:
-    """(B, N) V_i(s_i) = max_a Q_i[s_i, a] (float32)."""
-    return q_rows(q, layout, s).max(axis=-1).astype(np.float32)
-
-
-def greedy(rows: np.ndarray, u_tie: np.ndarray) -> np.ndarray:
-    """(B, N) argmax of rows (B, N, A) with ties broken by u_tie: the floor(u * n)-th tied action."""
-    best = rows.max(axis=-1, keepdims=True)
-    tied = rows == best
-    n_tied = tied.sum(axis=-1)
-    pick = np.minimum((u_tie * n_tied).astype(np.int64), n_tied - 1)
-    rank = np.cumsum(tied, axis=-1) - 1  # rank of each tied action among the tied
-    return np.argmax(tied & (rank == pick[..., None]), axis=-1)
+_NO_ROWS = np.zeros((0, 0), dtype=np.int64)
 
 
 def act(q: np.ndarray, layout: TableLayout, s: np.ndarray, epsilon: float, u_explore: np.ndarray,
         u_action: np.ndarray, u_tie: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Epsilon-greedy joint actions (B, N) for states s (B, N), and V(s) (B, N) from the same rows.
 
-    A node explores when ``u_explore < epsilon`` and then takes action ``floor(u_action * A_i)``.
+    A node explores when ``u_explore < epsilon`` and then takes action ``floor(u_action * A_i)``;
+    otherwise it takes the ``floor(u_tie * n)``-th of its n tied best actions.
     """
-    return act_from_rows(q_rows(q, layout, s), layout, epsilon, u_explore, u_action, u_tie)
+    s = np.ascontiguousarray(s, dtype=np.int64)
+    return _act(q, _NO_ROWS, s, layout.offset, layout.n_actions, np.float32(0.0), float(epsilon), u_explore,
+                u_action, u_tie, compiled=compiled_for(s.shape[0]))
+
+
+def state_values(q: np.ndarray, layout: TableLayout, s: np.ndarray) -> np.ndarray:
+    """(B, N) V_i(s_i) = max_a Q_i[s_i, a] (float32)."""
+    zeros = np.zeros(np.shape(s))
+    return act(q, layout, s, 0.0, zeros, zeros, zeros)[1]
+
+
+@kernel
+def _weighted(idx, w, x):
+    """(B, N) sum_j w[b, i, j] * x[b, j] (idx empty), or sum_k w[b, i, k] * x[b, idx[i, k]] (sparse), in order."""
+    b_sz, n, m = w.shape
+    dense = idx.shape[0] == 0
+    out = np.empty((b_sz, n))
+    for b in range(b_sz):
+        for i in range(n):
+            acc = w[b, i, 0] * x[b, 0 if dense else idx[i, 0]]
+            for j in range(1, m):
+                acc += w[b, i, j] * x[b, j if dense else idx[i, j]]
+            out[b, i] = acc
+    return out
+
+
+DENSE = np.zeros((0, 0), dtype=np.int64)  # the column index of dense weights: none
 
 
 def weighted_sum(w: np.ndarray, x: np.ndarray) -> np.ndarray:
     """(B, N) sum_j w[b, i, j] * x[b, j] in float64, accumulated strictly in ascending j.
 
-    ``cumsum`` is sequential, so a node that sums only its own row (zeros elsewhere) is
-    bit-identical to the batched engine.
+    The sum is sequential, so a node that sums only its own row (zeros elsewhere) is bit-identical
+    to the batched engine.
     """
-    prod = w * np.asarray(x, dtype=np.float64)[:, None, :]
-    return np.cumsum(prod, axis=-1)[..., -1]
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    return _weighted(DENSE, np.ascontiguousarray(w, dtype=np.float64), x, compiled=compiled_for(x.shape[0]))
 
 
 def sparse_weights(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -116,13 +158,52 @@ def weighted_sum_sparse(idx: np.ndarray, w_k: np.ndarray, x: np.ndarray) -> np.n
 
     The same terms in the same ascending order, so the same sums (a zero may differ in sign).
     """
-    prod = w_k * np.asarray(x, dtype=np.float64)[:, idx]
-    return np.cumsum(prod, axis=-1)[..., -1]
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    return _weighted(idx, np.ascontiguousarray(w_k), x, compiled=compiled_for(x.shape[0]))
 
 
 def td_target(reward_term: np.ndarray, value_term: np.ndarray, gamma: float) -> np.ndarray:
     """target_i = sum_j WR_ij R_j + gamma * sum_j WV_ij V_j(x'_j), from the two weighted sums."""
     return reward_term + gamma * value_term
+
+
+@kernel
+def _update(q, s, a, offset, n_actions, target, alpha, updated):
+    replace = updated.shape[0] > 0
+    for b in range(s.shape[0]):
+        for i in range(s.shape[1]):
+            k = offset[i] + s[b, i] * n_actions[i] + a[b, i]
+            q_new = np.float32((1.0 - alpha) * float(q[b, k]) + alpha * target[b, i])
+            if replace:
+                if not updated[b, k]:
+                    q_new = np.float32(target[b, i])
+                updated[b, k] = True
+            q[b, k] = q_new
+
+
+@kernel
+def _learn(q, s, a, offset, n_actions, idx_r, w_r, r, idx_v, w_v, v, gamma, alpha, bootstrap, updated):
+    value_term = _weighted(idx_v, w_v, v)
+    if not bootstrap:
+        value_term = np.zeros_like(value_term)
+    _update(q, s, a, offset, n_actions, _weighted(idx_r, w_r, r) + gamma * value_term, alpha, updated)
+
+
+def learn(q: np.ndarray, layout: TableLayout, s: np.ndarray, a: np.ndarray, w_r: tuple[np.ndarray, np.ndarray],
+          r: np.ndarray, w_v: tuple[np.ndarray, np.ndarray], v: np.ndarray, gamma: float, alpha: float,
+          bootstrap: bool, updated: np.ndarray | None = None) -> None:
+    """update() toward td_target of the weighted sums of rewards r and values v (B, N), in one call.
+
+    w_r and w_v are (DENSE, (B, N, N)) or sparse_weights(); without `bootstrap` the value term is 0.
+    """
+    s = np.ascontiguousarray(s, dtype=np.int64)
+    _learn(q, s, np.ascontiguousarray(a, dtype=np.int64), layout.offset, layout.n_actions, w_r[0], w_r[1],
+           np.ascontiguousarray(r, dtype=np.float64), w_v[0], w_v[1], np.ascontiguousarray(v, dtype=np.float64),
+           float(gamma), float(alpha), bool(bootstrap), _NO_UPDATED if updated is None else updated,
+           compiled=compiled_for(s.shape[0]))
+
+
+_NO_UPDATED = np.zeros((0, 0), dtype=np.bool_)
 
 
 def update(q: np.ndarray, layout: TableLayout, s: np.ndarray, a: np.ndarray, target: np.ndarray,
@@ -132,15 +213,10 @@ def update(q: np.ndarray, layout: TableLayout, s: np.ndarray, a: np.ndarray, tar
     ``updated`` (bool, q's shape): entries updated before; where False, Q[s, a] <- target instead
     (learning.q_first_update = "replace"), and it becomes True.
     """
-    flat = (np.arange(q.shape[0]) * q.shape[1])[:, None] + layout.offset + s * layout.n_actions + a
-    q_flat = q.reshape(-1)  # a view: q is C-contiguous
-    q_sa = q_flat[flat].astype(np.float64)
-    q_new = ((1.0 - alpha) * q_sa + alpha * target).astype(np.float32)
-    if updated is not None:
-        seen = updated.reshape(-1)
-        q_new = np.where(seen[flat], q_new, np.asarray(target, dtype=np.float32))
-        seen[flat] = True
-    q_flat[flat] = q_new
+    s = np.ascontiguousarray(s, dtype=np.int64)
+    _update(q, s, np.ascontiguousarray(a, dtype=np.int64), layout.offset, layout.n_actions,
+            np.ascontiguousarray(target, dtype=np.float64), float(alpha), _NO_UPDATED if updated is None else updated,
+            compiled=compiled_for(s.shape[0]))
 
 
 # ---- sparse tables: a row per (run, node, state) written so far ------------------------------------------------
@@ -249,17 +325,19 @@ def row_keys(layout: TableLayout, s: np.ndarray) -> np.ndarray:
     return (np.arange(s.shape[0], dtype=np.int64) * layout.states_total)[:, None] + layout.state_offset + s
 
 
-def sparse_q_rows(store: SparseRows, layout: TableLayout, s: np.ndarray) -> np.ndarray:
-    """(B, N, A_max) Q values of states s (B, N) from sparse rows; actions a node does not have are -inf."""
-    return np.where(layout.valid, store.read(row_keys(layout, s)), -np.inf)
+def sparse_act(store: SparseRows, layout: TableLayout, s: np.ndarray, epsilon: float, u_explore: np.ndarray,
+               u_action: np.ndarray, u_tie: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """act() on sparse rows: the same choices and values as the dense table would give."""
+    s = np.ascontiguousarray(s, dtype=np.int64)
+    ids = store.find(row_keys(layout, s))
+    return _act(store.rows, ids, s, layout.offset, layout.n_actions, store.fill, float(epsilon), u_explore,
+                u_action, u_tie, compiled=compiled_for(s.shape[0]))
 
 
-def act_from_rows(rows: np.ndarray, layout: TableLayout, epsilon: float, u_explore: np.ndarray,
-                  u_action: np.ndarray, u_tie: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """act() on rows already gathered (dense or sparse)."""
-    a_greedy = greedy(rows, u_tie)
-    a_random = np.minimum((u_action * layout.n_actions).astype(np.int64), layout.n_actions - 1)
-    return np.where(u_explore < epsilon, a_random, a_greedy), rows.max(axis=-1).astype(np.float32)
+def sparse_state_values(store: SparseRows, layout: TableLayout, s: np.ndarray) -> np.ndarray:
+    """(B, N) V(s) from sparse rows."""
+    zeros = np.zeros(np.shape(s))
+    return sparse_act(store, layout, s, 0.0, zeros, zeros, zeros)[1]
 
 
 def sparse_update(store: SparseRows, layout: TableLayout, s: np.ndarray, a: np.ndarray, target: np.ndarray,

@@ -154,7 +154,7 @@ class GridParallelEnv(ParallelEnv):
                 raise ValueError(f"step: action {a[0, i]} of {ag} out of range 0..{self.grid.n_actions[i] - 1}")
         self._sim.apply(spaces.requests(self._sim.views, a))
         r = self._sim.rewards
-        cost = float(spaces.step_cost(r)[0])
+        cost = float(self._sim.cost[0])
         t = self.tick
         self.tick += 1
         self.episode_step += 1
@@ -217,7 +217,7 @@ class GridParallelEnv(ParallelEnv):
         names = g.bus_names
         short = spaces.shortfall_volt(g, self._sim.v_bus)[0]
         lines = [f"grid {g.name}  tick {self.tick}  episode step {self.episode_step}/{self.episode_steps}  "
-                 f"cost {spaces.step_cost(self._sim.rewards)[0]:.3f} V"]
+                 f"cost {self._sim.cost[0]:.3f} V"]
         lines.append("distributors: " + "  ".join(f"{n} {v[i]:.2f} V" for i, n in enumerate(g.distributors)))
         lines.append("cities:       " + "  ".join(
             f"{n} {v[g.n_dist + c]:.2f}/{g.city_v_des_volt[c]:.0f} V" + (f" short {short[c]:.2f}" if short[c] else "")

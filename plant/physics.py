@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dvf.kernel import compiled_for, kernel
 from plant.grid import Grid
 
 
@@ -38,6 +39,7 @@ class Circuit:
     line_level_s: np.ndarray  # (L, n_levels) S, conductance of each line at each level, 1 / (r0_line * 2**k)
     line_index: np.ndarray  # (L,) 0..L-1, to pick each line's own conductance of a level
     city_load_s: np.ndarray  # (C,) S
+    all_in_service: np.ndarray  # (L,) ones: the in-service mask when no line is open
     tree: TreePlan | None = None  # the radial solve's plan, where it is used (see solve)
 
 
@@ -45,13 +47,16 @@ class Circuit:
 class TreePlan:
     """Elimination order of a forest of distributors: leaves first, one wave per depth, then back up.
 
-    Each wave k lists distributors at one depth (`node`), their parents (`parent`) and the lines to
-    them (`line`); a parent gathers its children's terms in a fixed order (np.subtract.at), so a
-    batch of one gives the same bits as a row of a larger batch.
+    Each wave lists distributors at one depth (`node`), their parents (`parent`) and the lines to
+    them (`line`); a parent gathers its children's terms in this fixed order, so a batch of one
+    gives the same bits as a row of a larger batch.
     """
 
     roots: np.ndarray  # (R,) one distributor per component, eliminated last
-    waves: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...]  # (node, parent, line), deepest first
+    node: np.ndarray  # (N - R,) the waves one after another, deepest first
+    parent: np.ndarray  # (N - R,)
+    line: np.ndarray  # (N - R,)
+    wave_start: np.ndarray  # (waves + 1,) where each wave starts in node/parent/line
 
 
 # Distributors from which a forest of them is solved by elimination along the tree instead of a dense
@@ -80,12 +85,11 @@ def tree_plan(grid: Grid) -> TreePlan | None:
                     todo.append(y)
     if len(dd) != n - len(roots):  # a cycle: not a forest
         return None
-    waves = []
-    for d in range(max(depth), 0, -1):
-        node = np.array([i for i in range(n) if depth[i] == d], dtype=np.int64)
-        waves.append((node, np.array([parent[i] for i in node], dtype=np.int64),
-                      np.array([pline[i] for i in node], dtype=np.int64)))
-    return TreePlan(np.array(roots, dtype=np.int64), tuple(waves))
+    order = [i for d in range(max(depth), 0, -1) for i in range(n) if depth[i] == d]
+    sizes = [sum(1 for i in range(n) if depth[i] == d) for d in range(max(depth), 0, -1)]
+    ints = lambda x: np.array(x, dtype=np.int64)  # noqa: E731
+    return TreePlan(ints(roots), ints(order), ints([parent[i] for i in order]), ints([pline[i] for i in order]),
+                    ints([0, *np.cumsum(sizes, dtype=np.int64).tolist()]))
 
 
 def circuit(grid: Grid) -> Circuit:
@@ -138,6 +142,7 @@ def circuit(grid: Grid) -> Circuit:
         line_level_s=line_level_s,
         line_index=np.arange(n_lines),
         city_load_s=load_s,
+        all_in_service=np.ones(n_lines),
         tree=tree_plan(grid) if n >= TREE_SOLVE_MIN_DIST else None,
     )
 
@@ -147,84 +152,132 @@ def line_conductance_s(c: Circuit, level: np.ndarray) -> np.ndarray:
     return c.line_level_s[c.line_index, np.asarray(level)]
 
 
-def assemble(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Nodal conductance matrices (B, N, N) over distributors and injected currents (B, N) for levels (B, L).
+@kernel
+def _assemble(level, in_service, line_level_s, city_line, city_series_s, diag_lines, feed_lines, feed_volt,
+              offdiag_flat, offdiag_line, n_dist, dense):
+    """Diagonal (B, N), currents (B, N), line conductances (B, L+1, last column 0) and, if dense, G (B, N, N).
 
-    Sums run in a fixed order, element by element, so that a batch of one gives bit-for-bit the
-    same matrix as the same row of a larger batch (the two engines must agree exactly).
+    Sums run element by element in a fixed order (padding adds 0.0), so every batch size gives the
+    same bits.
     """
-    diag, rhs, g = assemble_parts(c, level, in_service)
-    b_sz, n = rhs.shape
-    gm = np.zeros((b_sz, n * n))
-    gm[:, np.arange(n) * (n + 1)] = diag
-    gm[:, c.offdiag_flat] = -g[:, c.offdiag_line]
-    return gm.reshape(b_sz, n, n), rhs
+    b_sz, n_lines = level.shape
+    g = np.zeros((b_sz, n_lines + 1))
+    g_diag = np.zeros((b_sz, n_lines + 1))
+    diag = np.empty((b_sz, n_dist))
+    rhs = np.empty((b_sz, n_dist))
+    gm = np.zeros((b_sz, n_dist * n_dist if dense else 0))
+    for b in range(b_sz):
+        for li in range(n_lines):
+            x = float(line_level_s[li, level[b, li]]) * float(in_service[li])  # an open line conducts nothing
+            g[b, li] = x
+            g_diag[b, li] = x
+        for k in range(city_line.size):  # a city's line and load in series
+            li = city_line[k]
+            g_diag[b, li] = float(city_series_s[k, level[b, li]]) * float(in_service[li])
+        for i in range(n_dist):
+            acc = g_diag[b, diag_lines[i, 0]]
+            for j in range(1, diag_lines.shape[1]):
+                acc += g_diag[b, diag_lines[i, j]]
+            diag[b, i] = acc
+            cur = 0.0
+            for j in range(feed_lines.shape[1]):
+                cur += g[b, feed_lines[i, j]] * feed_volt[i, j]
+            rhs[b, i] = cur
+        if dense:
+            for i in range(n_dist):
+                gm[b, i * (n_dist + 1)] = diag[b, i]
+            for k in range(offdiag_flat.size):
+                gm[b, offdiag_flat[k]] = -g[b, offdiag_line[k]]
+    return diag, rhs, g, gm.reshape((b_sz, n_dist if dense else 0, n_dist if dense else 0))
+
+
+@kernel
+def _solve_tree(diag, rhs, g, roots, node, parent, line, wave_start):
+    """Distributor voltages (B, N) of a forest's nodal system by elimination leaves first, then back up.
+
+    Eliminating a leaf k into its parent p (line conductance g): d_p -= g^2 / d_k, b_p += g b_k / d_k;
+    then v_root = b_root / d_root and v_k = (b_k + g v_p) / d_k. No fill, no pivoting (the matrix is
+    an M-matrix: diagonally dominant, fed at every component). Waves run deepest first, and a
+    parent gathers its children's terms in the plan's order.
+    """
+    d = diag.copy()
+    bb = rhs.copy()
+    v = np.empty_like(bb)
+    n_waves = wave_start.size - 1
+    for r in range(d.shape[0]):
+        for w in range(n_waves):
+            for k in range(wave_start[w], wave_start[w + 1]):
+                gk, dk = g[r, line[k]], d[r, node[k]]
+                d[r, parent[k]] -= gk * gk / dk
+                bb[r, parent[k]] += gk * bb[r, node[k]] / dk
+        for k in range(roots.size):
+            v[r, roots[k]] = bb[r, roots[k]] / d[r, roots[k]]
+        for w in range(n_waves - 1, -1, -1):
+            for k in range(wave_start[w], wave_start[w + 1]):
+                v[r, node[k]] = (bb[r, node[k]] + g[r, line[k]] * v[r, parent[k]]) / d[r, node[k]]
+    return v
+
+
+@kernel
+def _bus_voltages(v_dist, level, in_service, city_line, city_owner, city_ratio, provider_volt, n_unknown):
+    """(B, n_bus) all bus voltages from the distributors' (B, N): cities by the divider rule, providers fixed."""
+    b_sz, n = v_dist.shape
+    v = np.empty((b_sz, n_unknown + provider_volt.size))
+    for b in range(b_sz):
+        for i in range(n):
+            v[b, i] = v_dist[b, i]
+        for k in range(city_line.size):
+            li = city_line[k]
+            v[b, n + k] = v_dist[b, city_owner[k]] * (float(city_ratio[k, level[b, li]]) * float(in_service[li]))
+        for k in range(provider_volt.size):
+            v[b, n_unknown + k] = provider_volt[k]
+    return v
+
+
+def _parts(c: Circuit, level: np.ndarray, in_service: np.ndarray | None, dense: bool):
+    level = np.ascontiguousarray(level, dtype=np.int64)
+    mask = c.all_in_service if in_service is None else np.ascontiguousarray(in_service, dtype=np.float64)
+    out = _assemble(level, mask, c.line_level_s, c.city_line, c.city_series_s, c.diag_lines, c.feed_lines,
+                    c.feed_volt, c.offdiag_flat, c.offdiag_line, c.n_dist, dense,
+                    compiled=compiled_for(level.shape[0]))
+    return level, mask, out
+
+
+def assemble(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Nodal conductance matrices (B, N, N) over distributors and injected currents (B, N) for levels (B, L)."""
+    _, _, (_, rhs, _, gm) = _parts(c, level, in_service, True)
+    return gm, rhs
 
 
 def assemble_parts(c: Circuit, level: np.ndarray,
                    in_service: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The nodal system's diagonal (B, N), injected currents (B, N) and line conductances (B, L)."""
-    b_sz, n_lines = level.shape
-    n = c.n_dist
-    g_pad = np.zeros((b_sz, n_lines + 1))  # column L is padding
-    g = g_pad[:, :n_lines]
-    g[...] = c.line_level_s[c.line_index, level]
-    if in_service is not None:
-        g *= in_service  # an open line conducts nothing
-    g_diag = g_pad.copy()
-    if c.city_line.size:
-        g_diag[:, c.city_line] = c.city_series_s[np.arange(c.city_line.size), level[:, c.city_line]]
-        if in_service is not None:
-            g_diag[:, c.city_line] *= in_service[c.city_line]
-    diag = g_diag[:, c.diag_lines[:, 0]]
-    for j in range(1, c.diag_lines.shape[1]):
-        diag += g_diag[:, c.diag_lines[:, j]]
-    rhs = np.zeros((b_sz, n))
-    for j in range(c.feed_lines.shape[1]):
-        rhs += g_pad[:, c.feed_lines[:, j]] * c.feed_volt[:, j]
-    return diag, rhs, g
+    _, _, (diag, rhs, g, _) = _parts(c, level, in_service, False)
+    return diag, rhs, g[:, :-1]
 
 
 def solve_tree(plan: TreePlan, diag: np.ndarray, rhs: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """Distributor voltages (B, N) of a forest's nodal system by elimination leaves first, then back up.
-
-    Eliminating a leaf k into its parent p (line conductance g): d_p -= g^2 / d_k, b_p += g b_k / d_k;
-    then v_root = b_root / d_root and v_k = (b_k + g v_p) / d_k. No fill, no pivoting (the matrix is
-    an M-matrix: diagonally dominant, fed at every component).
-    """
-    d, b = diag.copy(), rhs.copy()
-    for node, parent, line in plan.waves:
-        gk = g[:, line]
-        dk = d[:, node]
-        np.subtract.at(d, (slice(None), parent), gk * gk / dk)
-        np.add.at(b, (slice(None), parent), gk * b[:, node] / dk)
-    v = np.empty_like(b)
-    v[:, plan.roots] = b[:, plan.roots] / d[:, plan.roots]
-    for node, parent, line in reversed(plan.waves):
-        v[:, node] = (b[:, node] + g[:, line] * v[:, parent]) / d[:, node]
-    return v
+    """Distributor voltages (B, N) of a forest's nodal system (see _solve_tree) from its parts."""
+    return _solve_tree(diag, rhs, g, plan.roots, plan.node, plan.parent, plan.line, plan.wave_start,
+                       compiled=compiled_for(diag.shape[0]))
 
 
 def solve(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None) -> np.ndarray:
     """Bus voltages (B, n_bus) in volts for resistor levels (B, L): distributors, cities, providers.
 
     `in_service` (L,) is 1 for closed lines and 0 for open ones (a city on an open line gets 0 V).
+    A forest of many distributors is solved along the tree; otherwise numpy's LAPACK solves each
+    run's dense system (the same call for any batch size, so the same bits).
     """
-    level = np.atleast_2d(level)
-    b_sz = level.shape[0]
-    v = np.empty((b_sz, c.n_bus))
+    level, mask, (diag, rhs, g, gm) = _parts(c, np.atleast_2d(level), in_service, c.tree is None)
+    compiled = compiled_for(level.shape[0])
     if c.tree is not None:
-        v[:, : c.n_dist] = solve_tree(c.tree, *assemble_parts(c, level, in_service))
+        t = c.tree
+        v_dist = _solve_tree(diag, rhs, g, t.roots, t.node, t.parent, t.line, t.wave_start, compiled=compiled)
     else:
-        gm, rhs = assemble(c, level, in_service)
-        v[:, : c.n_dist] = np.linalg.solve(gm, rhs[..., None])[..., 0]
-    if c.city_line.size:
-        ratio = c.city_ratio[np.arange(c.city_line.size), level[:, c.city_line]]
-        if in_service is not None:
-            ratio = ratio * in_service[c.city_line]
-        v[:, c.n_dist : c.n_unknown] = v[:, c.city_owner] * ratio
-    v[:, c.n_unknown :] = c.provider_volt
-    return v
+        v_dist = np.linalg.solve(gm, rhs[..., None])[..., 0]
+    return _bus_voltages(v_dist, level, mask, c.city_line, c.city_owner, c.city_ratio, c.provider_volt,
+                         c.n_unknown, compiled=compiled)
 
 
 def kcl_residual_a(c: Circuit, level: np.ndarray, v_bus: np.ndarray) -> np.ndarray:
@@ -247,15 +300,50 @@ def views_on_line(view_line: np.ndarray, n_lines: int) -> np.ndarray:
     return out
 
 
+@kernel
+def _arbitrate(requests, views_on_line):
+    b_sz, n_views = requests.shape
+    change = np.zeros((b_sz, views_on_line.shape[0]), dtype=np.int64)
+    for b in range(b_sz):
+        for li in range(views_on_line.shape[0]):
+            total = 0
+            for k in range(2):
+                if views_on_line[li, k] < n_views:
+                    total += requests[b, views_on_line[li, k]]
+            change[b, li] = 1 if total > 0 else (-1 if total < 0 else 0)
+    return change
+
+
 def arbitrate(requests: np.ndarray, views_on_line: np.ndarray) -> np.ndarray:
     """(B, L) resistor moves from per-view requests (B, V) in {-1, 0, +1}.
 
     A distributor-distributor line has two requests; the paper's table equals sign(r1 + r2).
     """
-    req = np.concatenate([requests, np.zeros((requests.shape[0], 1), dtype=requests.dtype)], axis=1)
-    return np.sign(req[:, views_on_line[:, 0]] + req[:, views_on_line[:, 1]])
+    req = np.ascontiguousarray(requests, dtype=np.int64)
+    return _arbitrate(req, views_on_line, compiled=compiled_for(req.shape[0]))
+
+
+@kernel
+def _move(level, change, n_levels):
+    out = np.empty_like(level)
+    for b in range(level.shape[0]):
+        for li in range(level.shape[1]):
+            out[b, li] = min(max(level[b, li] + change[b, li], 0), n_levels - 1)
+    return out
+
+
+@kernel
+def _apply_requests(level, requests, views_on_line, n_levels):
+    return _move(level, _arbitrate(requests, views_on_line), n_levels)
+
+
+def apply_requests(level: np.ndarray, requests: np.ndarray, views_on_line: np.ndarray, n_levels: int) -> np.ndarray:
+    """(B, L) resistor levels after arbitrating per-view requests (B, V) and moving (arbitrate, then move)."""
+    req = np.ascontiguousarray(requests, dtype=np.int64)
+    return _apply_requests(level, req, views_on_line, n_levels, compiled=compiled_for(req.shape[0]))
 
 
 def move(level: np.ndarray, change: np.ndarray, n_levels: int) -> np.ndarray:
     """Resistor levels after halve (-1) / double (+1) moves; moves past the ends do nothing."""
-    return np.clip(level + change, 0, n_levels - 1)
+    level = np.ascontiguousarray(level, dtype=np.int64)
+    return _move(level, np.ascontiguousarray(change, dtype=np.int64), n_levels, compiled=compiled_for(level.shape[0]))

@@ -195,7 +195,7 @@ class Plant(Role):
             self.republish = (0, self.sim.node_states[0], None, None, self.sim.v_bus[0], self.sim.level[0])
         else:
             a, meta = self.ckpt.load_snapshot(tick)
-            self.sim.level, self.sim.v_bus, self.sim.line_state = a["sim_level"], a["sim_v_bus"], a["sim_line_state"]
+            self.sim.restore(a["sim_level"], a["sim_v_bus"], a["sim_line_state"])
             self.costs.rewind(tick, a["history"].tolist(), resend_from=self.costs.resend_from)
             self.sim.at_tick(tick)
             self.republish = (tick, a["s_next"], None if meta["no_act"] else a["s_act"],
@@ -213,7 +213,7 @@ class Plant(Role):
         if got is None:
             return None
         a, meta = got
-        self.sim.level, self.sim.v_bus, self.sim.line_state = a["sim_level"], a["sim_v_bus"], a["sim_line_state"]
+        self.sim.restore(a["sim_level"], a["sim_v_bus"], a["sim_line_state"])
         tick = int(meta["tick"])
         self.costs.rewind(tick, a["history"].tolist())  # the orchestrator takes the replayed costs
         self.sim.at_tick(tick)
@@ -287,7 +287,7 @@ class Plant(Role):
             self.svc.log(t, "topology", open_lines=[self.grid.line_ids[k] for k in np.flatnonzero(mask == 0)])
         self.sim.apply(req, t)
         r = self.sim.rewards
-        self.costs.add(t, float(spaces.step_cost(r)[0]), tuple(sorted(set(self.names) - set(self.reqs))))
+        self.costs.add(t, float(self.sim.cost[0]), tuple(sorted(set(self.names) - set(self.reqs))))
         if len(self.costs.pending) >= COST_BATCH or self.timeline.is_final(t + 1):
             self.costs.flush()
         s_next, v_bus, level = self.sim.node_states[0], self.sim.v_bus[0], self.sim.level[0]

@@ -31,6 +31,9 @@ class PlantSim:
         self.level = np.zeros((self.trials.size, grid.n_lines), dtype=np.int64)
         self.v_bus = np.zeros((self.trials.size, self.circuit.n_bus))
         self.line_state = np.zeros((self.trials.size, self.views.owner.size), dtype=np.int64)
+        self.node_states = np.zeros((self.trials.size, grid.n_dist), dtype=np.int64)  # (B, N) local state index
+        self.rewards = np.zeros((self.trials.size, grid.n_dist))  # (B, N) local reward at the current voltages
+        self.cost = np.zeros(self.trials.size)  # (B,) the step cost -sum_i R_i at the current voltages
 
     def reset_levels(self, tick: int) -> np.ndarray:
         """(B, L) the uniformly drawn resistor levels of an episode starting at `tick`."""
@@ -52,17 +55,26 @@ class PlantSim:
         """Put the resistors at given levels (B, L) as at an episode start and solve."""
         self.level = np.asarray(level, dtype=np.int64).reshape(self.level.shape).copy()
         self.v_bus = self._solve()
-        self.line_state = spaces.line_states(self.views, self.v_bus, None, self.level)
+        self._observe(None)
+
+    def restore(self, level: np.ndarray, v_bus: np.ndarray, line_state: np.ndarray) -> None:
+        """Back to saved levels, voltages and view states (a checkpoint), without solving again."""
+        self.level, self.v_bus, self.line_state = level, v_bus, line_state
+        self.node_states = spaces.node_states(self.views, line_state)
+        self.rewards = spaces.local_rewards(self.grid, v_bus)
+        self.cost = spaces.step_cost(self.rewards)
 
     def apply(self, req: np.ndarray, tick: int | None = None) -> None:
         """Arbitrate per-view requests (B, V), move the resistors, solve (with the outages of `tick`)."""
         if tick is not None:
             self.at_tick(tick)
-        change = physics.arbitrate(req, self.views_on_line)
-        self.level = physics.move(self.level, change, self.circuit.n_levels)
-        v_new = self._solve()
-        self.line_state = spaces.line_states(self.views, v_new, self.v_bus, self.level)
-        self.v_bus = v_new
+        self.level = physics.apply_requests(self.level, req, self.views_on_line, self.circuit.n_levels)
+        v_prev, self.v_bus = self.v_bus, self._solve()
+        self._observe(v_prev)
+
+    def _observe(self, v_prev: np.ndarray | None) -> None:
+        self.line_state, self.node_states, self.rewards, self.cost = spaces.observe(
+            self.views, self.grid, self.v_bus, v_prev, self.level)
 
     def _solve(self) -> np.ndarray:
         if self._memo is None:
@@ -75,13 +87,3 @@ class PlantSim:
             v = self._memo[key] = physics.solve(self.circuit, self.level, self.in_service)
             v.flags.writeable = False  # shared by every tick with these levels
         return v
-
-    @property
-    def node_states(self) -> np.ndarray:
-        """(B, N) each distributor's local state index."""
-        return spaces.node_states(self.views, self.line_state)
-
-    @property
-    def rewards(self) -> np.ndarray:
-        """(B, N) each distributor's local reward at the current voltages."""
-        return spaces.local_rewards(self.grid, self.v_bus)

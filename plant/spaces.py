@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dvf.kernel import compiled_for, kernel
 from plant.grid import Grid, LineKind
 
 ROSE, FELL, SAME = 0, 1, 2
@@ -91,30 +92,68 @@ def _starts(owner: np.ndarray, n_nodes: int) -> np.ndarray:
     return np.searchsorted(owner, np.arange(n_nodes))
 
 
+@kernel
+def _line_states(v_bus, v_prev, has_prev, level, own_bus, other_bus, line, n_item2, is_dd, is_city,
+                 city_v_des_volt, same_tol_volt, n_levels):
+    b_sz, n_views = v_bus.shape[0], own_bus.size
+    out = np.empty((b_sz, n_views), dtype=np.int64)
+    for b in range(b_sz):
+        for v in range(n_views):
+            v_other = v_bus[b, other_bus[v]]
+            item1 = 1 if v_other > v_bus[b, own_bus[v]] else 0
+            trend = SAME
+            if has_prev:
+                dv = v_other - v_prev[b, other_bus[v]]
+                trend = ROSE if dv > same_tol_volt else (FELL if dv < -same_tol_volt else SAME)
+            needs = 1 if v_other < city_v_des_volt[v] else 0
+            item2 = is_dd[v] * trend + is_city[v] * needs
+            k = level[b, line[v]]
+            item3 = AT_MIN if k == 0 else (AT_MAX if k == n_levels - 1 else BETWEEN)
+            out[b, v] = item1 * (n_item2[v] * 3) + item2 * 3 + item3
+    return out
+
+
 def line_states(vw: ViewIndex, v_bus: np.ndarray, v_bus_prev: np.ndarray | None, level: np.ndarray) -> np.ndarray:
     """(B, V) local state of every view from voltages (B, n_bus), previous voltages, levels (B, L).
 
     ``v_bus_prev=None`` marks the first tick of an episode, where item 2 of a distributor line is "same".
     """
-    v_own = v_bus[:, vw.own_bus]
-    v_other = v_bus[:, vw.other_bus]
-    item1 = v_other > v_own
-    if v_bus_prev is None:
-        trend = SAME
-    else:
-        dv = v_other - v_bus_prev[:, vw.other_bus]
-        # rose 0, fell 1, same 2
-        trend = SAME - 2 * (dv > vw.same_tol_volt) - (dv < -vw.same_tol_volt)
-    needs = v_other < vw.city_v_des_volt
-    item2 = vw.is_dd * trend + vw.is_city * needs
-    k = level[:, vw.line]
-    item3 = BETWEEN - 2 * (k == 0) - (k == vw.n_levels - 1)
-    return item1 * (vw.n_item2 * 3) + item2 * 3 + item3
+    level = np.ascontiguousarray(level, dtype=np.int64)
+    return _line_states(v_bus, v_bus if v_bus_prev is None else v_bus_prev, v_bus_prev is not None, level,
+                        vw.own_bus, vw.other_bus, vw.line, vw.n_item2, vw.is_dd, vw.is_city, vw.city_v_des_volt,
+                        vw.same_tol_volt, vw.n_levels, compiled=compiled_for(level.shape[0]))
+
+
+@kernel
+def _node_states(line_state, owner, state_mult, n_nodes):
+    out = np.zeros((line_state.shape[0], n_nodes), dtype=np.int64)
+    for b in range(line_state.shape[0]):
+        for v in range(owner.size):
+            out[b, owner[v]] += line_state[b, v] * state_mult[v]
+    return out
 
 
 def node_states(vw: ViewIndex, line_state: np.ndarray) -> np.ndarray:
     """(B, N) state index of every distributor from view states (B, V)."""
-    return np.add.reduceat(line_state * vw.state_mult, vw.starts, axis=1)
+    return _node_states(line_state, vw.owner, vw.state_mult, vw.n_nodes, compiled=compiled_for(line_state.shape[0]))
+
+
+@kernel
+def _observe(v_bus, v_prev, has_prev, level, own_bus, other_bus, line, n_item2, is_dd, is_city, city_v_des_volt,
+             same_tol_volt, n_levels, owner, state_mult, n_nodes, n_dist, city_owner, city_volt_des):
+    ls = _line_states(v_bus, v_prev, has_prev, level, own_bus, other_bus, line, n_item2, is_dd, is_city,
+                      city_v_des_volt, same_tol_volt, n_levels)
+    r = _local_rewards(v_bus, n_dist, city_owner, city_volt_des)
+    return ls, _node_states(ls, owner, state_mult, n_nodes), r, _step_cost(r)
+
+
+def observe(vw: ViewIndex, grid: Grid, v_bus: np.ndarray, v_bus_prev: np.ndarray | None,
+            level: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What a tick's solve shows: view states (B, V), node states (B, N), rewards (B, N), step costs (B,)."""
+    return _observe(v_bus, v_bus if v_bus_prev is None else v_bus_prev, v_bus_prev is not None, level,
+                    vw.own_bus, vw.other_bus, vw.line, vw.n_item2, vw.is_dd, vw.is_city, vw.city_v_des_volt,
+                    vw.same_tol_volt, vw.n_levels, vw.owner, vw.state_mult, vw.n_nodes, grid.n_dist, grid.city_owner,
+                    grid.city_v_des_volt, compiled=compiled_for(level.shape[0]))
 
 
 def decode_states(vw: ViewIndex, s: np.ndarray) -> np.ndarray:
@@ -127,9 +166,19 @@ def split_line_state(vw: ViewIndex, line_state: np.ndarray) -> tuple[np.ndarray,
     return line_state // (vw.n_item2 * 3), (line_state // 3) % vw.n_item2, line_state % 3
 
 
+@kernel
+def _requests(a, owner, action_mult):
+    out = np.empty((a.shape[0], owner.size), dtype=np.int64)
+    for b in range(a.shape[0]):
+        for v in range(owner.size):
+            out[b, v] = (a[b, owner[v]] // action_mult[v]) % 3 - 1
+    return out
+
+
 def requests(vw: ViewIndex, a: np.ndarray) -> np.ndarray:
     """(B, V) per-line requests in {-1, 0, +1} from joint actions (B, N)."""
-    return (a[:, vw.owner] // vw.action_mult) % 3 - 1
+    a = np.ascontiguousarray(a, dtype=np.int64)
+    return _requests(a, vw.owner, vw.action_mult, compiled=compiled_for(a.shape[0]))
 
 
 def joint_action(vw: ViewIndex, req: np.ndarray) -> np.ndarray:
@@ -143,15 +192,20 @@ def shortfall_volt(grid: Grid, v_bus: np.ndarray) -> np.ndarray:
     return np.maximum(0.0, grid.city_v_des_volt - v_city)
 
 
+@kernel
+def _local_rewards(v_bus, n_dist, city_owner, city_v_des_volt):
+    out = np.zeros((v_bus.shape[0], n_dist))
+    for b in range(v_bus.shape[0]):
+        for c in range(city_owner.size):  # fixed order: the same bits for any batch size
+            short = city_v_des_volt[c] - v_bus[b, n_dist + c]
+            out[b, city_owner[c]] -= short if short > 0.0 else 0.0
+    return out
+
+
 def local_rewards(grid: Grid, v_bus: np.ndarray) -> np.ndarray:
     """(B, N) reward R_i = -sum of the shortfalls of the cities on distributor i (docs/model.md section 4)."""
-    short = shortfall_volt(grid, v_bus)
-    out = np.zeros((v_bus.shape[0], grid.n_dist))
-    owner = grid.city_owner
-    # Fixed-order accumulation: bit-identical for any batch size.
-    for c in range(grid.n_city):
-        out[:, owner[c]] -= short[:, c]
-    return out
+    return _local_rewards(v_bus, grid.n_dist, grid.city_owner, grid.city_v_des_volt,
+                          compiled=compiled_for(v_bus.shape[0]))
 
 
 def max_step_cost(grid: Grid) -> float:
@@ -159,12 +213,18 @@ def max_step_cost(grid: Grid) -> float:
     return float(np.sum(grid.city_v_des_volt))
 
 
+@kernel
+def _step_cost(r):
+    cost = np.zeros(r.shape[0])
+    for b in range(r.shape[0]):
+        for i in range(r.shape[1]):
+            cost[b] -= r[b, i]
+    return cost
+
+
 def step_cost(r: np.ndarray) -> np.ndarray:
     """(B,) step cost -sum_i R_i, summed in ascending node order."""
-    cost = np.zeros(r.shape[0])
-    for i in range(r.shape[1]):
-        cost -= r[:, i]
-    return cost
+    return _step_cost(r, compiled=compiled_for(r.shape[0]))
 
 
 def global_reward(r: np.ndarray) -> np.ndarray:

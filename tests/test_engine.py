@@ -20,11 +20,13 @@ def run(grid, specs, cfg=SHORT):
     return e.run(), e
 
 
-def test_batch_of_one_equals_its_row_in_a_batch():
+@pytest.mark.parametrize("grid", PAPER_GRIDS)
+def test_batch_of_one_equals_its_row_in_a_batch(grid):
+    # A batch of one runs the kernels interpreted, a batch of eight compiled (dvf/kernel.py).
     specs = [RunSpec(a, t) for a in ("global", "local", "dreward", "dvf") for t in (0, 3)]
-    cost_all, e_all = run("B", specs)
+    cost_all, e_all = run(grid, specs)
     for k in (0, 3, 6, 7):
-        cost_one, e_one = run("B", [specs[k]])
+        cost_one, e_one = run(grid, [specs[k]])
         np.testing.assert_array_equal(cost_one[0], cost_all[k])
         np.testing.assert_array_equal(e_one.agents.q[0], e_all.agents.q[k])
 
@@ -62,14 +64,20 @@ def test_schedules_follow_the_model_section_7():
     assert cfg.protocol.learn_steps == 60000 and cfg.protocol.eval_steps == 60000 and cfg.learning.gamma == 0.95
 
 
-def test_ties_break_by_the_tie_stream():
-    rows = np.zeros((1, 4, 5))
-    rows[0, 1, [1, 3]] = 2.0  # node 1: two tied best actions
-    u = np.array([[0.0, 0.1, 0.99, 0.5]])
-    a = ql.greedy(rows, u)
-    np.testing.assert_array_equal(a[0], [0, 1, 4, 2])  # floor(u * n)-th tied action
-    a2 = ql.greedy(rows, np.array([[0.0, 0.6, 0.0, 0.0]]))
-    assert a2[0, 1] == 3
+@pytest.mark.parametrize("batch", [1, 3])  # interpreted (a batch of one) and compiled
+def test_ties_break_by_the_tie_stream(batch):
+    layout = ql.table_layout(np.ones(4, dtype=np.int64), np.full(4, 5))
+    q = ql.new_tables(layout, batch)
+    q[:, layout.offset[1] + np.array([1, 3])] = 2.0  # node 1: two tied best actions
+    s, no = np.zeros((batch, 4), dtype=np.int64), np.ones((batch, 4))
+    u = np.tile([[0.0, 0.1, 0.99, 0.5]], (batch, 1))
+    a, v = ql.act(q, layout, s, 0.0, no, no, u)
+    np.testing.assert_array_equal(a, np.tile([0, 1, 4, 2], (batch, 1)))  # floor(u * n)-th tied action
+    np.testing.assert_array_equal(v, np.tile(np.float32([0, 2, 0, 0]), (batch, 1)))
+    a2, _ = ql.act(q, layout, s, 0.0, no, no, np.tile([[0.0, 0.6, 0.0, 0.0]], (batch, 1)))
+    assert (a2[:, 1] == 3).all()
+    a3, _ = ql.act(q, layout, s, 0.5, np.full((batch, 4), 0.4), np.full((batch, 4), 0.99), u)  # all explore
+    assert (a3 == 4).all()
 
 
 def test_counter_based_draws_are_pure_and_uniform():

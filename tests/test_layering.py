@@ -17,8 +17,10 @@ LAYERS = ("base", "domain", "runners", "apps", "cli")
 RUNNERS = {"plant/service.py", "node_agent/service.py", "orchestrator/service.py", "orchestrator/__init__.py"}
 ZENOH_ALLOWED = {"dvf/transport.py", "dvf/service.py", "apps/router.py", "plant/service.py", "node_agent/service.py",
                  "orchestrator/service.py"}
-KERNELS = {"dvf/rng.py": set(), "plant/physics.py": {"plant.grid"}, "plant/spaces.py": {"plant.grid"},
-           "node_agent/qlearning.py": set(), "node_agent/weights.py": set()}
+# numba only inside dvf/kernel.py, and only when a batch calls a compiled kernel.
+KERNELS = {"dvf/rng.py": set(), "dvf/kernel.py": {"numba"}, "plant/physics.py": {"plant.grid", "dvf.kernel"},
+           "plant/spaces.py": {"plant.grid", "dvf.kernel"}, "node_agent/qlearning.py": {"dvf.kernel"},
+           "node_agent/weights.py": set()}
 
 
 def layer(rel: str) -> str:

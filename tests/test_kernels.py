@@ -1,0 +1,137 @@
+"""Each kernel's two forms (dvf/kernel.py): compiled and interpreted give the same bits; one run never loads numba."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from node_agent import qlearning as ql
+from plant import physics, spaces
+from plant.grid import load_grid
+from tests.helpers import ROOT
+
+
+def both(k, *args):
+    """The kernel's result interpreted and compiled, on copies of the arguments (some kernels write in place)."""
+    copies = [[a.copy() if isinstance(a, np.ndarray) else a for a in args] for _ in range(2)]
+    return k.py(*copies[0]), k.jit(*copies[1]), copies
+
+
+def same(x, y):
+    if isinstance(x, tuple):
+        assert len(x) == len(y) and all(same(a, b) for a, b in zip(x, y, strict=True))
+        return True
+    if x is None:
+        return y is None
+    assert np.asarray(x).dtype == np.asarray(y).dtype
+    np.testing.assert_array_equal(x, y)
+    # Bit for bit, signed zeros included.
+    assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
+    return True
+
+
+@pytest.mark.parametrize("grid", ["B", "D"])
+def test_plant_kernels_compiled_equal_interpreted(grid):
+    g = load_grid(grid)
+    c, vw = physics.circuit(g), spaces.view_index(g)
+    rnd = np.random.default_rng(7)
+    level = rnd.integers(0, g.physics.n_levels, size=(5, g.n_lines))
+    mask = np.ones(g.n_lines)
+    mask[rnd.integers(0, g.n_lines)] = 0.0  # one open line
+    req = rnd.integers(-1, 2, size=(5, vw.owner.size))
+    out, jit, _ = both(physics._apply_requests, level, req, physics.views_on_line(vw.line, g.n_lines), 6)
+    assert same(out, jit)
+    args = (level, mask, c.line_level_s, c.city_line, c.city_series_s, c.diag_lines, c.feed_lines, c.feed_volt,
+            c.offdiag_flat, c.offdiag_line, c.n_dist, True)
+    out, jit, _ = both(physics._assemble, *args)
+    assert same(out, jit)
+    v_d = np.linalg.solve(out[3], out[1][..., None])[..., 0]
+    v_bus, jit, _ = both(physics._bus_voltages, v_d, level, mask, c.city_line, c.city_owner, c.city_ratio,
+                         c.provider_volt, c.n_unknown)
+    assert same(v_bus, jit)
+    v_prev = v_bus[::-1].copy()
+    for prev, has in ((v_prev, True), (v_bus, False)):
+        out, jit, _ = both(spaces._observe, v_bus, prev, has, level, vw.own_bus, vw.other_bus, vw.line, vw.n_item2,
+                           vw.is_dd, vw.is_city, vw.city_v_des_volt, vw.same_tol_volt, vw.n_levels, vw.owner,
+                           vw.state_mult, vw.n_nodes, g.n_dist, g.city_owner, g.city_v_des_volt)
+        assert same(out, jit)
+    a = rnd.integers(0, 27, size=(5, g.n_dist)) % g.n_actions
+    out, jit, _ = both(spaces._requests, a, vw.owner, vw.action_mult)
+    assert same(out, jit)
+
+
+def test_tree_solve_compiled_equals_interpreted():
+    from plant.generate import GridSpec, generate_doc, set_scarcity
+    from plant.grid import grid_from_dict
+
+    spec = GridSpec(family="tree", distributors=physics.TREE_SOLVE_MIN_DIST, seed=2, branching=3)
+    g = grid_from_dict(set_scarcity(generate_doc(spec), spec))
+    c = physics.circuit(g)
+    level = np.random.default_rng(1).integers(0, 6, size=(4, g.n_lines))
+    diag, rhs, gl, _ = physics._assemble.py(level, c.all_in_service, c.line_level_s, c.city_line, c.city_series_s,
+                                            c.diag_lines, c.feed_lines, c.feed_volt, c.offdiag_flat, c.offdiag_line,
+                                            c.n_dist, False)
+    t = c.tree
+    out, jit, _ = both(physics._solve_tree, diag, rhs, gl, t.roots, t.node, t.parent, t.line, t.wave_start)
+    assert same(out, jit)
+
+
+def test_learning_kernels_compiled_equal_interpreted():
+    rnd = np.random.default_rng(5)
+    layout = ql.table_layout(np.array([4, 3, 5]), np.array([27, 9, 3]))
+    b = 6
+    # Few distinct values, so that ties are common; one row all equal.
+    q = rnd.integers(-2, 1, size=(b, layout.total)).astype(np.float32) * np.float32(0.37)
+    s = rnd.integers(0, 3, size=(b, 3))
+    u = [rnd.random((b, 3)) for _ in range(3)]
+    for eps in (0.0, 0.5, 1.0):
+        out, jit, _ = both(ql._act, q, ql._NO_ROWS, s, layout.offset, layout.n_actions, np.float32(0), eps, *u)
+        assert same(out, jit)
+    rows = rnd.integers(-1, 1, size=(7, layout.a_max)).astype(np.float32)
+    ids = rnd.integers(-1, 7, size=(b, 3))  # -1: a row never written
+    out, jit, _ = both(ql._act, rows, ids, s, layout.offset, layout.n_actions, np.float32(-1.5), 0.3, *u)
+    assert same(out, jit)
+    a = rnd.integers(0, 3, size=(b, 3))
+    w = rnd.random((b, 3, 3)) * (rnd.random((b, 3, 3)) < 0.6)
+    r, v = -rnd.random((b, 3)), rnd.random((b, 3)).astype(np.float32).astype(np.float64)
+    idx, w_k = ql.sparse_weights(w)
+    for w_r, w_v in (((ql.DENSE, w), (ql.DENSE, w)), ((idx, w_k), (idx, w_k))):
+        for boot in (True, False):
+            for upd in (ql._NO_UPDATED, rnd.random(q.shape) < 0.5):
+                _, _, (c_py, c_jit) = both(ql._learn, q, s, a, layout.offset, layout.n_actions, w_r[0], w_r[1], r,
+                                           w_v[0], w_v[1], v, 0.95, 0.1, boot, upd)
+                assert same(c_py[0], c_jit[0]) and same(c_py[-1], c_jit[-1])  # the tables and the `updated` masks
+
+
+def test_a_process_of_one_run_never_loads_numba():
+    # What a node and the plant do each tick, on one run: interpreted kernels, so no LLVM in the process.
+    code = """
+import sys
+import numpy as np
+from dvf.config import load_experiment
+from dvf.ticks import Timeline
+from node_agent import service as _node_service  # noqa: F401
+from plant import service as _plant_service  # noqa: F401
+from node_agent.agent import TabularAgents
+from node_agent.qlearning import DENSE
+from plant import spaces
+from plant.grid import load_grid
+from plant.sim import PlantSim
+cfg = load_experiment()
+g = load_grid("D")
+sim = PlantSim(g, 0, np.array([0]), memo_solve=True)
+sim.reset(0)
+ag = TabularAgents(g.n_states, g.n_actions, np.arange(g.n_dist), [0], Timeline(cfg.protocol, cfg.learning))
+s = sim.node_states
+for t in range(50):
+    a, _ = ag.act(t, s)
+    sim.apply(spaces.requests(sim.views, a), t)
+    w = (DENSE, np.eye(g.n_dist)[None])
+    ag.learn_weighted(t, s, a, w, sim.rewards, w, ag.values(sim.node_states))
+    s = sim.node_states
+assert "numba" not in sys.modules, "a process of one run loaded numba"
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
