@@ -1,13 +1,14 @@
 """The message floor of a tick: a grid's exact message pattern over Zenoh with no computation at all.
 
-Usage: python bench/floor.py [--grid B] [--ticks 5000]
+Usage: python bench/floor.py [--grid B,D] [--ticks 5000]
 
 One "plant" process puts an observation for every distributor and waits for every request; one
 process per distributor answers each observation with a request and a neighbour message and
 waits for its neighbours' messages, as `dvf up` does, with the same sessions, publishers and
 receive path (dvf.service), but no decoding, learning or physics. Its tick rate is the ceiling
 any implementation of the design reaches on this machine with zenoh-python; the real run's rate
-is printed beside it, from a `dvf up` of the same length.
+is printed beside it, from a `dvf up` of the same length, with each process's CPU per tick (start-up
+taken off) and a node's and the plant's own work: that CPU minus the floor's.
 """
 
 from __future__ import annotations
@@ -69,6 +70,7 @@ def node(endpoint: str, grid: str, name: str, ticks: int) -> None:
         # A neighbour's token follows its subscriptions: once seen, puts to it are not lost.
         if not pump(lambda: live >= set(nbrs)):
             return
+        cpu0 = _cpu_s()
         for t in range(ticks):
             if not pump(lambda: bool(early)):
                 return
@@ -79,6 +81,12 @@ def node(endpoint: str, grid: str, name: str, ticks: int) -> None:
             if not pump(lambda t=t: seen.get(t, 0) >= len(nbrs)):  # this tick's neighbour terms, as a learner waits
                 return
             seen.pop(t, None)
+        print(json.dumps({"tick_cpu_s": _cpu_s() - cpu0}), flush=True)  # the ticks' CPU, start-up left out
+
+
+def _cpu_s() -> float:
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
 
 
 def plant(grid: str, ticks: int) -> dict:
@@ -94,7 +102,7 @@ def plant(grid: str, ticks: int) -> dict:
         pubs = [svc.publisher(f"floor/obs/{d}") for d in g.distributors]
         svc.announce()
         kids = [subprocess.Popen([sys.executable, __file__, "--node", ep, "--grid", grid, "--id", d,
-                                  "--ticks", str(ticks)]) for d in g.distributors]
+                                  "--ticks", str(ticks)], stdout=subprocess.PIPE, text=True) for d in g.distributors]
         alive: set[str] = set()
 
         def all_live() -> bool:
@@ -107,7 +115,6 @@ def plant(grid: str, ticks: int) -> dict:
             raise SystemExit("the node processes did not come up within 60 s")
         time.sleep(0.5)  # let gossip finish linking the nodes to each other before timing
         stamps = np.empty(ticks + 1)
-        cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         self0 = resource.getrusage(resource.RUSAGE_SELF)
         stamps[0] = time.perf_counter()
         for t in range(ticks):
@@ -123,13 +130,10 @@ def plant(grid: str, ticks: int) -> dict:
                     got += 1
             stamps[t + 1] = time.perf_counter()
         self1 = resource.getrusage(resource.RUSAGE_SELF)
-        for k in kids:
-            k.wait(timeout=30)
-        cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        node_cpu_s = [json.loads(k.communicate(timeout=30)[0].strip().splitlines()[-1])["tick_cpu_s"] for k in kids]
     dt = np.diff(stamps) * 1e6
     plant_cpu = (self1.ru_utime + self1.ru_stime - self0.ru_utime - self0.ru_stime) / ticks * 1e6
-    # Children's CPU includes their start-up; their share is an upper bound.
-    node_cpu = (cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime) / ticks / len(kids) * 1e6
+    node_cpu = sum(node_cpu_s) / len(node_cpu_s) / ticks * 1e6
     return {"ticks_per_second": ticks / (stamps[-1] - stamps[0]), "p50_us": float(np.median(dt)),
             "p99_us": float(np.percentile(dt, 99)), "plant_cpu_us": plant_cpu, "node_cpu_us": node_cpu}
 
@@ -147,7 +151,7 @@ def real_run(grid: str, ticks: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--grid", default="B")
+    ap.add_argument("--grid", default="B,D", help="grids, comma-separated")
     ap.add_argument("--ticks", type=int, default=5000)
     ap.add_argument("--node", help=argparse.SUPPRESS)
     ap.add_argument("--id", help=argparse.SUPPRESS)
@@ -156,16 +160,23 @@ def main() -> None:
     if a.node:
         node(a.node, a.grid, a.id, a.ticks)
         return
-    f = plant(a.grid, a.ticks)
-    print(f"grid {a.grid} message floor (no computation): {f['ticks_per_second']:.0f} ticks/s, tick p50 "
-          f"{f['p50_us']:.0f} us, p99 {f['p99_us']:.0f} us; CPU per tick: plant {f['plant_cpu_us']:.0f} us, "
-          f"node <= {f['node_cpu_us']:.0f} us")
-    if not a.no_real:
-        s = real_run(a.grid, a.ticks)
-        print(f"grid {a.grid} dvf up, same length: {s['ticks_per_second']:.0f} ticks/s, tick p50 "
+    for grid in a.grid.split(","):
+        f = plant(grid, a.ticks)
+        print(f"grid {grid} message floor (no computation): {f['ticks_per_second']:.0f} ticks/s, tick p50 "
+              f"{f['p50_us']:.0f} us, p99 {f['p99_us']:.0f} us; CPU per tick: plant {f['plant_cpu_us']:.0f} us, "
+              f"node mean {f['node_cpu_us']:.0f} us (start-up left out)")
+        if a.no_real:
+            continue
+        s = real_run(grid, a.ticks)
+        cpu = {w: v / a.ticks * 1e6 for w, v in s["tick_cpu_seconds"].items()}
+        nodes = [v for w, v in cpu.items() if w.startswith("node/")]
+        node_mean = sum(nodes) / len(nodes)
+        print(f"grid {grid} dvf up, same length: {s['ticks_per_second']:.0f} ticks/s, tick p50 "
               f"{s['tick_us']['p50']:.0f} us, p99 {s['tick_us']['p99']:.0f} us "
-              f"({s['ticks_per_second'] / f['ticks_per_second']:.0%} of the floor)")
-
+              f"({s['ticks_per_second'] / f['ticks_per_second']:.0%} of the floor, p99/p50 "
+              f"{s['tick_us']['p99'] / s['tick_us']['p50']:.1f}); CPU per tick without start-up: plant "
+              f"{cpu['plant/plant']:.0f} us (own work {cpu['plant/plant'] - f['plant_cpu_us']:.0f} us), node mean "
+              f"{node_mean:.0f} us, max {max(nodes):.0f} us (own work {node_mean - f['node_cpu_us']:.0f} us)")
 
 if __name__ == "__main__":
     sys.path.insert(0, str(ROOT))

@@ -1,5 +1,6 @@
 """Distributed tick rate: ticks/s and tick period p50/p99 of `dvf up` on grids B and D, beside a Zenoh
-ping-pong round trip between two Python processes measured in the same run.
+ping-pong round trip between two Python processes measured in the same run; with each process's CPU
+per tick (all threads, and the main thread; start-up left out), its start-up and its peak memory.
 
 Usage: python bench/ticks.py [--ticks 4000] [--grids B,D] [--algorithm dvf]
 """
@@ -38,15 +39,22 @@ def main() -> None:
                 raise SystemExit(f"dvf up failed on grid {g}: {p.stderr[-500:]}")
             s = json.loads((Path(d) / "summary.json").read_text())
         tu = s["tick_us"]
-        cpu = s["cpu_seconds"]
+        cpu = {w: v / a.ticks * 1e6 for w, v in s["tick_cpu_seconds"].items()}
+        main = {f"node/{k}": d["main_thread_cpu_s"] for k, d in s["nodes"].items()}
         n = len(s["nodes"])
+        nodes = sorted(v for w, v in cpu.items() if w.startswith("node/"))
+        init = sorted(v for w, v in s["startup_s"].items() if w.startswith("node/"))
+        rss = sorted(v for w, v in s["rss_mib"].items() if w.startswith("node/"))
         print(f"grid {g} ({n} node processes + plant + orchestrator, {a.algorithm}): {s['ticks_per_second']:.0f} "
               f"ticks/s; tick period p50 {tu['p50']:.0f} us, p99 {tu['p99']:.0f} us = "
-              f"{tu['p50'] / rtt['median_us']:.1f}x the round trip; CPU per tick: plant "
-              f"{cpu['plant/plant'] / a.ticks * 1e6:.0f} us, node mean "
-              f"{sum(v for k, v in cpu.items() if k.startswith('node/')) / n / a.ticks * 1e6:.0f} us, orchestrator "
-              f"{cpu['orchestrator'] / a.ticks * 1e6:.0f} us (start-up included)")
-
+              f"{tu['p50'] / rtt['median_us']:.1f}x the round trip")
+        print(f"  CPU per tick without start-up: plant {cpu['plant/plant']:.0f} us, node mean "
+              f"{sum(nodes) / n:.0f} us (max {nodes[-1]:.0f}; main thread mean "
+              f"{sum(main.values()) / n / a.ticks * 1e6:.0f} us incl. start-up), orchestrator "
+              f"{s['cpu_seconds']['orchestrator'] / a.ticks * 1e6:.0f} us incl. start-up")
+        print(f"  node start-up (launch to first tick) median {init[n // 2]:.2f} s, max {init[-1]:.2f} s; "
+              f"node peak RSS median {rss[n // 2]:.0f} MiB, max {rss[-1]:.0f} MiB; plant "
+              f"{s['rss_mib']['plant/plant']:.0f} MiB")
 
 if __name__ == "__main__":
     main()

@@ -251,6 +251,20 @@ class Role:
         self.epoch = 0  # the exact recovery this process last took part in
         self._rollback: tuple[int, int] | None = None  # (epoch, tick) the orchestrator rolls back to
         self._go = 0  # the epoch whose go came
+        self._started: tuple[float, float] | None = None  # (CPU s, s since launch) when start() succeeded
+        self._init_s = process_age_s()  # imports and the session open: s from launch to here
+
+    def usage(self) -> dict[str, float | None]:
+        """What a bye reports of this process's cost: CPU, start-up seconds and peak RSS.
+
+        CPU in all and before the first tick (start_cpu_s); seconds from launch to the session open
+        (init_s) and to the first tick (startup_s).
+        """
+        return {"cpu_s": cpu_seconds(), "main_thread_cpu_s": thread_cpu_seconds(),
+                "start_cpu_s": None if self._started is None else self._started[0],
+                "init_s": round(self._init_s, 3),
+                "startup_s": None if self._started is None else round(self._started[1], 3),
+                "rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
 
     def run(self) -> int:
         """start(), ticks(), stop(); returns stop()'s exit code (0 if the run never got going)."""
@@ -258,6 +272,7 @@ class Role:
             try:
                 if not self.start():
                     return 0
+                self._started = (cpu_seconds(), process_age_s())
             except Hold as h:
                 self._recover(h.epoch)
             while True:
@@ -406,6 +421,16 @@ def cpu_seconds() -> float:
     """User + system CPU seconds of this process so far (all threads, zenoh's included)."""
     ru = resource.getrusage(resource.RUSAGE_SELF)
     return round(ru.ru_utime + ru.ru_stime, 3)
+
+
+def process_age_s() -> float:
+    """Seconds since this process was launched (from /proc; 0.0 where there is none)."""
+    try:
+        start_ticks = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        uptime_s = float(Path("/proc/uptime").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 0.0
+    return max(0.0, uptime_s - start_ticks / os.sysconf("SC_CLK_TCK"))
 
 
 def thread_cpu_seconds() -> float:

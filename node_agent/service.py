@@ -10,7 +10,7 @@ import numpy as np
 from dvf import wire
 from dvf.config import RunConfig
 from dvf.membership import Change
-from dvf.service import HELLO_EVERY_S, Role, RunError, Service, cpu_seconds, serve, thread_cpu_seconds
+from dvf.service import HELLO_EVERY_S, Role, RunError, Service, serve
 from dvf.ticks import Timeline, act_and_value
 from dvf.transport import TransportConfig
 from node_agent.agent import TabularAgents
@@ -52,6 +52,7 @@ class Node(Role):
         self.max_reward = 1.01 * spaces.max_step_cost(g)
         self.max_value = self.max_reward / (1.0 - rc.experiment.learning.gamma)
         self._linked_at: tuple[int | None, set[str]] = (None, set())
+        self._rows: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
         self.member_from: dict[str, int] = {}  # neighbour -> first tick it takes part in
         self.obs: dict[int, wire.Obs] = {}
         self.nb: dict[int, dict[str, wire.Neighbour]] = {}
@@ -327,9 +328,9 @@ class Node(Role):
             s_act, a, v_next = self._act(o)
             if self.s_prev is not None and self.timeline.learns(t - 1) and o.reward is not None:
                 self._learn(t, o.reward, v_next)
-            self.obs = {k: m for k, m in self.obs.items() if k > t}
-            self.nb = {k: m for k, m in self.nb.items() if k > t}
-            self.grw = {k: m for k, m in self.grw.items() if k > t}
+            for inbox in (self.obs, self.nb, self.grw):
+                for k in [k for k in inbox if k <= t]:
+                    del inbox[k]
             if o.final:
                 return
             self.s_prev, self.a_prev = s_act, a
@@ -345,9 +346,16 @@ class Node(Role):
     def stop(self) -> int:
         """Bye, with the table's digest, the update counts, the bad messages and the CPU used."""
         self.svc.log(self.t or 0, "bye", q_sha256=self.q_sha256(), updates=self.updates,
-                     partial_ticks=self.partial_ticks, bad=dict(self.svc.bad), cpu_s=cpu_seconds(),
-                     main_thread_cpu_s=thread_cpu_seconds())
+                     partial_ticks=self.partial_ticks, bad=dict(self.svc.bad), **self.usage())
         return 0
+
+    def _weight_rows(self, reported: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """Row i of (WR, WV) over the neighbours that reported (a few sets in a whole run, so kept)."""
+        rows = self._rows.get(reported)
+        if rows is None:
+            rows = self._rows[reported] = weight_rows(self.rc.algorithm, self.i, reported, self.n,
+                                                      self.rc.experiment.learning.f_self_weight)
+        return rows
 
     def _learn(self, t: int, r_own: float, v_own: float) -> None:
         """Update Q[x_{t-1}, a_{t-1}] once the neighbour terms of tick t are here (or time out)."""
@@ -365,8 +373,7 @@ class Node(Role):
         linked = self._linked(t - 1)
         got = {j: m for j, m in self.nb.get(t, {}).items() if j in linked}
         # F over the linked neighbours that reported for this tick (all of them in a clean run).
-        wr, wv = weight_rows(self.rc.algorithm, self.i, [self.grid.node_index(j) for j in got], self.n,
-                             self.rc.experiment.learning.f_self_weight)
+        wr, wv = self._weight_rows(tuple(sorted(self.grid.node_index(j) for j in got)))
         r_vec = np.zeros((1, self.n))
         v_vec = np.zeros((1, self.n))
         r_vec[0, self.i], v_vec[0, self.i] = r_own, v_own

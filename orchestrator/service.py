@@ -319,7 +319,12 @@ class Orchestrator(Role):
             "engine": "zenoh", "run_id": self.keys.run, "ticks_per_second": round(total / wall, 1) if wall else None,
             "nodes": nodes, "held_ticks": len(self.held), "bad_messages": bad,
             "tick_us": self.byes.get("plant/plant", {}).get("tick_us"),
-            "cpu_seconds": {**{w: d.get("cpu_s") for w, d in self.byes.items()}, "orchestrator": cpu_seconds()}})
+            "cpu_seconds": {**{w: d.get("cpu_s") for w, d in self.byes.items()}, "orchestrator": cpu_seconds()},
+            # The ticks' share of it (start-up taken off), the time from launch to ready, the peak memory.
+            "tick_cpu_seconds": {w: round(d["cpu_s"] - d["start_cpu_s"], 3) for w, d in self.byes.items()
+                                 if d.get("start_cpu_s") is not None and d.get("cpu_s") is not None},
+            "startup_s": {w: d.get("startup_s") for w, d in self.byes.items()},
+            "rss_mib": {w: d.get("rss_mib") for w, d in self.byes.items()}})
         self.events.write("done", ticks=total, wall_seconds=round(wall, 3), summary=str(path))
         if self.progress:
             print(f"run {self.keys.run}: {total} ticks in {wall:.1f} s ({total / wall:,.0f} ticks/s), "

@@ -9,7 +9,7 @@ import numpy as np
 from dvf import wire
 from dvf.config import RunConfig
 from dvf.membership import Change
-from dvf.service import HELLO_EVERY_S, Role, RunError, Service, cpu_seconds, serve, thread_cpu_seconds
+from dvf.service import HELLO_EVERY_S, Role, RunError, Service, serve
 from dvf.ticks import Timeline
 from dvf.transport import TransportConfig
 from plant import spaces, topology
@@ -322,8 +322,7 @@ class Plant(Role):
         dt_us = dt_us if dt_us.size else np.zeros(1)
         tick_us = {"p50": round(float(np.median(dt_us)), 1), "p99": round(float(np.percentile(dt_us, 99)), 1),
                    "mean": round(float(dt_us.mean()), 1)}
-        self.svc.log(max(self.t, 0), "bye", bad=dict(self.svc.bad), cpu_s=cpu_seconds(),
-                     main_thread_cpu_s=thread_cpu_seconds(), tick_us=tick_us)
+        self.svc.log(max(self.t, 0), "bye", bad=dict(self.svc.bad), tick_us=tick_us, **self.usage())
         return 0
 
 
