@@ -6,6 +6,8 @@ from enum import IntEnum
 
 import numpy as np
 
+from dvf.kernel import kernel
+
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
@@ -55,3 +57,34 @@ def uniform_from_key(k: np.ndarray, tick, idx=0) -> np.ndarray:
 def uniform(seed, trial, stream, node, tick, idx=0) -> np.ndarray:
     """Uniform in [0, 1) at coordinates (seed, trial, stream, node, tick, idx)."""
     return uniform_from_key(key(seed, trial, stream, node), tick, idx)
+
+
+@kernel
+def _mix1(z):
+    z = z + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@kernel
+def _uniform_ticks(keys, tick0, n_ticks):
+    out = np.empty((n_ticks, keys.size))
+    for t in range(n_ticks):
+        tk = np.uint64(tick0 + t)
+        for k in range(keys.size):
+            h = _mix1(_mix1(keys[k] ^ tk) ^ np.uint64(0))
+            out[t, k] = float(h >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+    return out
+
+
+def uniform_ticks(keys: np.ndarray, tick0: int, n_ticks: int, compiled: bool) -> np.ndarray:
+    """(n_ticks, *keys.shape) uniforms of precomputed keys at ticks tick0 .. tick0 + n_ticks - 1 (idx 0).
+
+    The same numbers as uniform_from_key(keys, tick); compiled for a batch, numpy's vector form otherwise
+    (the same integer arithmetic, so the same bits: tests/test_kernels.py).
+    """
+    if not compiled:
+        return uniform_from_key(keys[None], np.arange(tick0, tick0 + n_ticks).reshape((-1,) + (1,) * keys.ndim))
+    flat = np.ascontiguousarray(keys, dtype=np.uint64).reshape(-1)
+    return _uniform_ticks(flat, int(tick0), int(n_ticks), compiled=True).reshape((n_ticks, *keys.shape))

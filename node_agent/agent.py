@@ -9,6 +9,7 @@ import numpy as np
 
 from dvf import rng
 from dvf.errors import DvfError
+from dvf.kernel import compiled_for
 from dvf.ticks import Timeline
 from node_agent import qlearning as ql
 
@@ -78,8 +79,7 @@ class TabularAgents:
         k = tick - self._u_t0
         if self._u_t0 < 0 or not 0 <= k < len(self._u):
             self._u_t0, k = tick, 0
-            ticks = np.arange(tick, tick + DRAW_BLOCK)[:, None, None, None]
-            self._u = rng.uniform_from_key(self._keys[None], ticks)
+            self._u = rng.uniform_ticks(self._keys, tick, DRAW_BLOCK, compiled_for(self.trials.size))
         return self._u[k]
 
     def act(self, tick: int, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -290,10 +290,11 @@ class SparseRows:
         if new.any():
             n_new = int(new.sum())
             if self.n + n_new > self.rows.shape[0]:
-                grown = np.full((max(2 * self.rows.shape[0], self.n + n_new, 1024), self.a_max), self.fill,
-                                dtype=np.float32)
+                # np.empty: the pages past the rows in use stay untouched (no RSS) until rows land there.
+                grown = np.empty((max(2 * self.rows.shape[0], self.n + n_new, 1024), self.a_max), dtype=np.float32)
                 grown[: self.n] = self.rows[: self.n]
                 self.rows = grown
+            self.rows[self.n : self.n + n_new] = self.fill  # new rows read as the fill until written
             if 2 * (self.n + n_new) > self.slot_key.size:  # keep the hash at most half full
                 old_k, old_r = self.slot_key, self.slot_row
                 used = old_k >= 0

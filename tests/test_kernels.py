@@ -135,3 +135,14 @@ print("ok")
 """
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+def test_draws_compiled_equal_numpy():
+    from dvf import rng
+
+    keys = rng.key(3, np.arange(4)[None, :, None], np.arange(3)[:, None, None], np.arange(5)[None, None, :])
+    vec = rng.uniform_ticks(keys, 1000, 7, compiled=False)
+    assert same(rng.uniform_ticks(keys, 1000, 7, compiled=True), vec)
+    with np.errstate(over="ignore"):  # numpy scalars warn on the wrap-around that is the point
+        assert same(rng._uniform_ticks.py(keys.reshape(-1)[:6], 1000, 2), vec[:2].reshape(2, -1)[:, :6])
+    np.testing.assert_array_equal(vec[2], rng.uniform_from_key(keys, 1002))
