@@ -222,12 +222,35 @@ def update(q: np.ndarray, layout: TableLayout, s: np.ndarray, a: np.ndarray, tar
 # ---- sparse tables: a row per (run, node, state) written so far ------------------------------------------------
 
 
+@kernel
+def _find(slot_key, slot_row, mask, keys, home):
+    """Row of each key, -1 where it is absent: linear probing from its home slot to it or an empty slot."""
+    out = np.empty(keys.size, dtype=np.int64)
+    for k in range(keys.size):
+        pos = home[k]
+        while slot_key[pos] != keys[k] and slot_key[pos] != -1:
+            pos = (pos + 1) & mask
+        out[k] = slot_row[pos] if slot_key[pos] == keys[k] else -1
+    return out
+
+
+@kernel
+def _insert(slot_key, slot_row, mask, keys, home, ids):
+    """Put absent, distinct keys with their row ids into the first empty slot of their probe path, in order."""
+    for k in range(keys.size):
+        pos = home[k]
+        while slot_key[pos] != -1:
+            pos = (pos + 1) & mask
+        slot_key[pos] = keys[k]
+        slot_row[pos] = ids[k]
+
+
 class SparseRows:
     """Q rows stored only once written: an open-addressing hash of int64 keys to rows of a growing store.
 
     A row never written reads as `fill` (zeros by default), as a fresh dense table does, so learning is the same bit for
     bit (tested against the dense tables); memory follows the states visited, not the states there are.
-    Lookups are vectorised linear probing: their cost follows the batch, not the rows stored.
+    Lookups are linear probing (kernels _find, _insert): their cost follows the batch, not the rows stored.
     """
 
     _MUL = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing
@@ -244,22 +267,16 @@ class SparseRows:
         self.slot_key = np.full(1 << self.bits, -1, dtype=np.int64)  # -1: empty (keys are >= 0)
         self.slot_row = np.zeros(1 << self.bits, dtype=np.int64)
 
-    def _probe(self, keys: np.ndarray) -> np.ndarray:
-        """Slot of each key (1-d): where it is, or the first empty slot on its probe path."""
-        mask = (1 << self.bits) - 1
-        pos = ((keys.astype(np.uint64) * self._MUL) >> np.uint64(64 - self.bits)).astype(np.int64)
-        todo = np.arange(keys.size)
-        while todo.size:
-            at = self.slot_key[pos[todo]]
-            todo = todo[(at != keys[todo]) & (at != -1)]
-            pos[todo] = (pos[todo] + 1) & mask
-        return pos
+    def _home(self, keys: np.ndarray) -> np.ndarray:
+        """Each key's first slot (Fibonacci hashing; numpy's uint64 arrays wrap without a warning)."""
+        return ((keys.astype(np.uint64) * self._MUL) >> np.uint64(64 - self.bits)).astype(np.int64)
 
     def find(self, keys: np.ndarray) -> np.ndarray:
         """Row of each key (any shape), -1 where none was written."""
-        flat = keys.reshape(-1)
-        pos = self._probe(flat)
-        return np.where(self.slot_key[pos] == flat, self.slot_row[pos], -1).reshape(keys.shape)
+        flat = np.ascontiguousarray(keys, dtype=np.int64).reshape(-1)
+        ids = _find(self.slot_key, self.slot_row, (1 << self.bits) - 1, flat, self._home(flat),
+                    compiled=compiled_for(flat.size))
+        return ids.reshape(keys.shape)
 
     def read(self, keys: np.ndarray) -> np.ndarray:
         """(*keys.shape, a_max) float32 rows of the keys, the fill where none was written."""
@@ -271,13 +288,9 @@ class SparseRows:
 
     def _insert(self, keys: np.ndarray, ids: np.ndarray) -> None:
         """Put new (absent, distinct) keys with their rows into the hash."""
-        while keys.size:
-            pos = self._probe(keys)
-            slot, first = np.unique(pos, return_index=True)  # of keys probing to one empty slot, the first wins
-            self.slot_key[slot], self.slot_row[slot] = keys[first], ids[first]
-            rest = np.ones(keys.size, dtype=bool)
-            rest[first] = False
-            keys, ids = keys[rest], ids[rest]
+        keys = np.ascontiguousarray(keys, dtype=np.int64)
+        _insert(self.slot_key, self.slot_row, (1 << self.bits) - 1, keys, self._home(keys),
+                np.ascontiguousarray(ids, dtype=np.int64), compiled=compiled_for(keys.size))
 
     def write(self, keys: np.ndarray, col: np.ndarray, values: np.ndarray, ids: np.ndarray | None = None) -> None:
         """rows[key][col] = value for each key (distinct within a call), allocating rows for new keys.
