@@ -146,3 +146,17 @@ def test_draws_compiled_equal_numpy():
     with np.errstate(over="ignore"):  # numpy scalars warn on the wrap-around that is the point
         assert same(rng._uniform_ticks.py(keys.reshape(-1)[:6], 1000, 2), vec[:2].reshape(2, -1)[:, :6])
     np.testing.assert_array_equal(vec[2], rng.uniform_from_key(keys, 1002))
+
+
+def test_sparse_hash_compiled_equals_interpreted():
+    store = ql.SparseRows(3, capacity=64)
+    keys = np.random.default_rng(2).choice(1 << 40, size=20, replace=False).astype(np.int64)
+    home = store._home(keys)
+    tables = []
+    for form in ("py", "jit"):  # the same slots after inserting, and the same finds, present or not
+        sk, sr = store.slot_key.copy(), store.slot_row.copy()
+        getattr(ql._insert, form)(sk, sr, 63, keys[:12], home[:12], np.arange(12))
+        tables.append((sk, sr, getattr(ql._find, form)(sk, sr, 63, keys, home)))
+    for a, b in zip(*tables, strict=True):
+        assert same(a, b)
+    np.testing.assert_array_equal(tables[0][2], [*range(12), *[-1] * 8])
