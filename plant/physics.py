@@ -234,12 +234,12 @@ def _bus_voltages(v_dist, level, in_service, city_line, city_owner, city_ratio, 
     return v
 
 
-def _parts(c: Circuit, level: np.ndarray, in_service: np.ndarray | None, dense: bool):
+def _parts(c: Circuit, level: np.ndarray, in_service: np.ndarray | None, dense: bool, compiled: bool | None = None):
     level = np.ascontiguousarray(level, dtype=np.int64)
     mask = c.all_in_service if in_service is None else np.ascontiguousarray(in_service, dtype=np.float64)
     out = _assemble(level, mask, c.line_level_s, c.city_line, c.city_series_s, c.diag_lines, c.feed_lines,
                     c.feed_volt, c.offdiag_flat, c.offdiag_line, c.n_dist, dense,
-                    compiled=compiled_for(level.shape[0]))
+                    compiled=compiled_for(level.shape[0]) if compiled is None else compiled)
     return level, mask, out
 
 
@@ -262,15 +262,17 @@ def solve_tree(plan: TreePlan, diag: np.ndarray, rhs: np.ndarray, g: np.ndarray)
                        compiled=compiled_for(diag.shape[0]))
 
 
-def solve(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None) -> np.ndarray:
+def solve(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None,
+          compiled: bool | None = None) -> np.ndarray:
     """Bus voltages (B, n_bus) in volts for resistor levels (B, L): distributors, cities, providers.
 
     `in_service` (L,) is 1 for closed lines and 0 for open ones (a city on an open line gets 0 V).
     A forest of many distributors is solved along the tree; otherwise numpy's LAPACK solves each
-    run's dense system (the same call for any batch size, so the same bits).
+    run's dense system (the same call for any batch size, so the same bits). `compiled` picks the
+    kernels' form (default: compiled for any batch but one; the same bits either way).
     """
-    level, mask, (diag, rhs, g, gm) = _parts(c, np.atleast_2d(level), in_service, c.tree is None)
-    compiled = compiled_for(level.shape[0])
+    level, mask, (diag, rhs, g, gm) = _parts(c, np.atleast_2d(level), in_service, c.tree is None, compiled)
+    compiled = compiled_for(level.shape[0]) if compiled is None else compiled
     if c.tree is not None:
         t = c.tree
         v_dist = _solve_tree(diag, rhs, g, t.roots, t.node, t.parent, t.line, t.wave_start, compiled=compiled)
@@ -337,10 +339,12 @@ def _apply_requests(level, requests, views_on_line, n_levels):
     return _move(level, _arbitrate(requests, views_on_line), n_levels)
 
 
-def apply_requests(level: np.ndarray, requests: np.ndarray, views_on_line: np.ndarray, n_levels: int) -> np.ndarray:
+def apply_requests(level: np.ndarray, requests: np.ndarray, views_on_line: np.ndarray, n_levels: int,
+                   compiled: bool | None = None) -> np.ndarray:
     """(B, L) resistor levels after arbitrating per-view requests (B, V) and moving (arbitrate, then move)."""
     req = np.ascontiguousarray(requests, dtype=np.int64)
-    return _apply_requests(level, req, views_on_line, n_levels, compiled=compiled_for(req.shape[0]))
+    return _apply_requests(level, req, views_on_line, n_levels,
+                           compiled=compiled_for(req.shape[0]) if compiled is None else compiled)
 
 
 def move(level: np.ndarray, change: np.ndarray, n_levels: int) -> np.ndarray:

@@ -76,7 +76,7 @@ class Plant(Role):
         self.grid = load_grid(rc.grid_file)
         self.timeline = Timeline(rc.experiment.protocol, rc.experiment.learning)
         self.sim = PlantSim(self.grid, rc.experiment.protocol.seed, np.array([rc.trial]), rc.experiment.outages,
-                            memo_solve=True)
+                            memo_solve=True, compiled=True)
         self.topology_ticks = set(topology.changes(self.sim.outages))
         lv = self.sim.views
         self.names = self.grid.distributors

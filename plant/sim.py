@@ -16,8 +16,12 @@ MEMO_MAX = 1 << 16
 class PlantSim:
     """Resistor levels and last solve of B runs of one grid (a distributed plant is B = 1)."""
 
-    def __init__(self, grid: Grid, seed: int, trials: np.ndarray, outages=(), memo_solve: bool = False) -> None:
+    def __init__(self, grid: Grid, seed: int, trials: np.ndarray, outages=(), memo_solve: bool = False,
+                 compiled: bool | None = None) -> None:
         self.grid = grid
+        # The kernels' form (dvf/kernel.py): None compiles them for any batch but one; the plant
+        # process compiles them for its one run too, since its tick is on every tick's critical path.
+        self.compiled = compiled
         # A plant of one run revisits the same resistor settings over and over: remember their
         # solves (the same arrays physics.solve returns, so results are unchanged bit for bit).
         self._memo: dict[bytes, np.ndarray] | None = {} if memo_solve else None
@@ -68,22 +72,32 @@ class PlantSim:
         """Arbitrate per-view requests (B, V), move the resistors, solve (with the outages of `tick`)."""
         if tick is not None:
             self.at_tick(tick)
-        self.level = physics.apply_requests(self.level, req, self.views_on_line, self.circuit.n_levels)
+        self.level = physics.apply_requests(self.level, req, self.views_on_line, self.circuit.n_levels, self.compiled)
         v_prev, self.v_bus = self.v_bus, self._solve()
         self._observe(v_prev)
 
     def _observe(self, v_prev: np.ndarray | None) -> None:
         self.line_state, self.node_states, self.rewards, self.cost = spaces.observe(
-            self.views, self.grid, self.v_bus, v_prev, self.level)
+            self.views, self.grid, self.v_bus, v_prev, self.level, self.compiled)
 
     def _solve(self) -> np.ndarray:
         if self._memo is None:
-            return physics.solve(self.circuit, self.level, self.in_service)
+            return physics.solve(self.circuit, self.level, self.in_service, self.compiled)
         key = self.level.tobytes() + (b"" if self.in_service is None else self.in_service.tobytes())
         v = self._memo.get(key)
         if v is None:
             if len(self._memo) >= MEMO_MAX:
                 self._memo.clear()
-            v = self._memo[key] = physics.solve(self.circuit, self.level, self.in_service)
+            v = self._memo[key] = physics.solve(self.circuit, self.level, self.in_service, self.compiled)
             v.flags.writeable = False  # shared by every tick with these levels
         return v
+
+
+def warm_kernels() -> None:
+    """Compile (or load from numba's cache) the kernels a plant process runs, e.g. while building an image."""
+    from plant.grid import load_grid
+
+    sim = PlantSim(load_grid("B"), 0, np.array([0]), memo_solve=True, compiled=True)
+    sim.reset(0)
+    sim.apply(np.zeros((1, sim.views.owner.size), dtype=np.int64), 0)
+    sim.restore(sim.level, sim.v_bus, sim.line_state)

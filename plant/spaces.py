@@ -147,13 +147,13 @@ def _observe(v_bus, v_prev, has_prev, level, own_bus, other_bus, line, n_item2, 
     return ls, _node_states(ls, owner, state_mult, n_nodes), r, _step_cost(r)
 
 
-def observe(vw: ViewIndex, grid: Grid, v_bus: np.ndarray, v_bus_prev: np.ndarray | None,
-            level: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def observe(vw: ViewIndex, grid: Grid, v_bus: np.ndarray, v_bus_prev: np.ndarray | None, level: np.ndarray,
+            compiled: bool | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """What a tick's solve shows: view states (B, V), node states (B, N), rewards (B, N), step costs (B,)."""
     return _observe(v_bus, v_bus if v_bus_prev is None else v_bus_prev, v_bus_prev is not None, level,
                     vw.own_bus, vw.other_bus, vw.line, vw.n_item2, vw.is_dd, vw.is_city, vw.city_v_des_volt,
                     vw.same_tol_volt, vw.n_levels, vw.owner, vw.state_mult, vw.n_nodes, grid.n_dist, grid.city_owner,
-                    grid.city_v_des_volt, compiled=compiled_for(level.shape[0]))
+                    grid.city_v_des_volt, compiled=compiled_for(level.shape[0]) if compiled is None else compiled)
 
 
 def decode_states(vw: ViewIndex, s: np.ndarray) -> np.ndarray:

@@ -104,8 +104,8 @@ def test_learning_kernels_compiled_equal_interpreted():
                 assert same(c_py[0], c_jit[0]) and same(c_py[-1], c_jit[-1])  # the tables and the `updated` masks
 
 
-def test_a_process_of_one_run_never_loads_numba():
-    # What a node and the plant do each tick, on one run: interpreted kernels, so no LLVM in the process.
+def test_a_node_process_never_loads_numba():
+    # What a node does each tick (and a plant of one run by default): interpreted kernels, so no LLVM.
     code = """
 import sys
 import numpy as np
@@ -130,7 +130,7 @@ for t in range(50):
     w = (DENSE, np.eye(g.n_dist)[None])
     ag.learn_weighted(t, s, a, w, sim.rewards, w, ag.values(sim.node_states))
     s = sim.node_states
-assert "numba" not in sys.modules, "a process of one run loaded numba"
+assert "numba" not in sys.modules, "a node's tick loaded numba"
 print("ok")
 """
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -160,3 +160,20 @@ def test_sparse_hash_compiled_equals_interpreted():
     for a, b in zip(*tables, strict=True):
         assert same(a, b)
     np.testing.assert_array_equal(tables[0][2], [*range(12), *[-1] * 8])
+
+
+@pytest.mark.parametrize("grid", ["B", "D"])
+def test_the_plant_process_compiled_equals_interpreted(grid):
+    # The plant process runs its one run compiled (plant/service.py); the engine's reference is interpreted.
+    from plant.sim import PlantSim
+
+    g = load_grid(grid)
+    sims = [PlantSim(g, 0, np.array([2]), memo_solve=True, compiled=c) for c in (False, True)]
+    reqs = np.random.default_rng(4).integers(-1, 2, size=(60, 1, sims[0].views.owner.size))
+    for s in sims:
+        s.reset(0)
+    for t in range(60):
+        for s in sims:
+            s.apply(reqs[t], t)
+        for f in ("level", "v_bus", "line_state", "node_states", "rewards", "cost"):
+            assert same(getattr(sims[0], f), getattr(sims[1], f))
