@@ -18,7 +18,7 @@ RUNNERS = {"plant/service.py", "node_agent/service.py", "orchestrator/service.py
 ZENOH_ALLOWED = {"dvf/transport.py", "dvf/service.py", "apps/router.py", "plant/service.py", "node_agent/service.py",
                  "orchestrator/service.py"}
 # numba only inside dvf/kernel.py, and only when a batch calls a compiled kernel.
-KERNELS = {"dvf/rng.py": set(), "dvf/kernel.py": {"numba"}, "plant/physics.py": {"plant.grid", "dvf.kernel"},
+KERNELS = {"dvf/rng.py": {"dvf.kernel"}, "dvf/kernel.py": {"numba"}, "plant/physics.py": {"plant.grid", "dvf.kernel"},
            "plant/spaces.py": {"plant.grid", "dvf.kernel"}, "node_agent/qlearning.py": {"dvf.kernel"},
            "node_agent/weights.py": set()}
 
