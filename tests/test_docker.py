@@ -91,6 +91,9 @@ class Grid:
             if got:
                 return got
             if self.inspect("orchestrator", "{{.State.Status}}") == "exited":
+                got = cond()  # it may have exited between the two looks: what it left decides
+                if got:
+                    return got
                 break
             time.sleep(0.5)
         tail = [f"{e.get('event')} {e.get('who', e.get('id'))} {e.get('tick', '')}" for e in self.events()[-15:]]
