@@ -6,6 +6,7 @@ All nodes' tables of one run live in one flat float32 row; node i owns the slice
 
 from __future__ import annotations
 
+import mmap
 from dataclasses import dataclass
 
 import numpy as np
@@ -259,8 +260,40 @@ class SparseRows:
         self.a_max = a_max
         self.fill = np.float32(fill)  # what an entry never written reads as (learning.q_init)
         self._alloc_slots(capacity)
-        self.rows = np.zeros((0, a_max), dtype=np.float32)  # capacity grows by doubling
+        self._set_rows(np.zeros((0, a_max), dtype=np.float32))
         self.n = 0  # rows in use
+
+    # ---- the row store: an anonymous memory map that doubles in place -----------------------------------------
+    def _set_rows(self, rows: np.ndarray) -> None:
+        """A fresh store holding `rows` (and room for more)."""
+        # Private: a shared anonymous map is a shmem file that mremap does not grow (reads past it: SIGBUS).
+        self._mm = mmap.mmap(-1, max(rows.shape[0], 1024) * self.a_max * 4, flags=mmap.MAP_PRIVATE)
+        self.rows = np.frombuffer(self._mm, dtype=np.float32).reshape(-1, self.a_max)  # (capacity, a_max)
+        self.rows[: rows.shape[0]] = rows
+
+    def _reserve(self, n_rows: int) -> None:
+        """Room for n_rows rows: the map doubles in place (mremap moves its pages, copying nothing)."""
+        if n_rows <= self.rows.shape[0]:
+            return
+        n_bytes = max(2 * self.rows.shape[0], n_rows) * self.a_max * 4
+        old, self.rows = self.rows, None
+        try:
+            del old  # our own view: the map cannot move while one exists
+            self._mm.resize(n_bytes)
+            self.rows = np.frombuffer(self._mm, dtype=np.float32).reshape(-1, self.a_max)
+        except (BufferError, OSError, SystemError, ValueError):  # someone holds a view, or no mremap here
+            kept = np.frombuffer(self._mm, dtype=np.float32).reshape(-1, self.a_max)
+            self._set_rows(kept)
+            self._reserve(n_rows)
+
+    def __getstate__(self) -> dict:
+        state = {k: v for k, v in self.__dict__.items() if k not in ("_mm", "rows")}
+        return {**state, "rows": self.rows[: self.n].copy()}
+
+    def __setstate__(self, state: dict) -> None:
+        rows = state.pop("rows")
+        self.__dict__.update(state)
+        self._set_rows(rows)
 
     def _alloc_slots(self, capacity: int) -> None:
         self.bits = int(capacity).bit_length() - 1
@@ -302,12 +335,9 @@ class SparseRows:
         new = ids < 0
         if new.any():
             n_new = int(new.sum())
-            if self.n + n_new > self.rows.shape[0]:
-                # np.empty: the pages past the rows in use stay untouched (no RSS) until rows land there.
-                grown = np.empty((max(2 * self.rows.shape[0], self.n + n_new, 1024), self.a_max), dtype=np.float32)
-                grown[: self.n] = self.rows[: self.n]
-                self.rows = grown
-            self.rows[self.n : self.n + n_new] = self.fill  # new rows read as the fill until written
+            self._reserve(self.n + n_new)
+            if self.fill != 0:  # a fresh map reads 0
+                self.rows[self.n : self.n + n_new] = self.fill  # new rows read as the fill until written
             if 2 * (self.n + n_new) > self.slot_key.size:  # keep the hash at most half full
                 old_k, old_r = self.slot_key, self.slot_row
                 used = old_k >= 0
@@ -324,12 +354,13 @@ class SparseRows:
         used = self.slot_key >= 0
         keys, ids = self.slot_key[used], self.slot_row[used]
         order = np.argsort(keys)
-        return {"keys": keys[order], "ids": ids[order], "rows": self.rows[: self.n]}
+        return {"keys": keys[order], "ids": ids[order], "rows": self.rows[: self.n].copy()}
 
     def load(self, arrays: dict[str, np.ndarray]) -> None:
         """Back to the state of `arrays()` (a checkpoint)."""
         keys, ids = arrays["keys"].astype(np.int64), arrays["ids"].astype(np.int64)
-        self.rows, self.n = arrays["rows"].astype(np.float32).copy(), int(arrays["rows"].shape[0])
+        self._set_rows(arrays["rows"].astype(np.float32))
+        self.n = int(arrays["rows"].shape[0])
         self._alloc_slots(1 << max(12, (4 * max(self.n, 1)).bit_length()))
         self._insert(keys, ids)
 

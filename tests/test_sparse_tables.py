@@ -91,3 +91,25 @@ def test_the_neighbour_sums_of_large_grids_equal_the_dense_sums(algorithm):
     assert np.array_equal(dense + 0.0, sparse + 0.0)  # + 0.0 folds -0.0 into 0.0
     k = {"global": g.n_dist, "local": 1}.get(algorithm, 1 + int(g.adjacency.sum(1).max()))
     assert ql.sparse_weights(w)[0].shape[1] == k
+
+
+def test_the_row_store_grows_in_place_keeps_its_rows_and_copies_whole():
+    import copy
+
+    store = ql.SparseRows(5, fill=-0.5)
+    keys = np.arange(5000, dtype=np.int64) * 7919
+    held = store.rows  # a caller's view: the map cannot move under it, so the store copies instead
+    for k in range(0, keys.size, 1000):  # 5000 rows: past the first map's 1024, twice
+        store.write(keys[k : k + 1000], np.full(1000, 2), np.arange(k, k + 1000, dtype=np.float32))
+    assert store.rows.shape[0] >= 5000 and held.shape[0] == 1024
+    del held
+    store.write(np.arange(5000, 9000, dtype=np.int64) * 7919, np.zeros(4000, dtype=np.int64),
+                np.ones(4000, dtype=np.float32))  # now the map moves in place
+    rows = store.read(keys[[0, 1234, 4999]])
+    np.testing.assert_array_equal(rows[:, 2], [0, 1234, 4999])
+    np.testing.assert_array_equal(rows[:, [0, 1, 3, 4]], -0.5)  # never written: the fill
+    twin = copy.deepcopy(store)  # the study forks engines this way
+    twin.write(keys[:1], np.zeros(1, dtype=np.int64), np.full(1, 9.0, dtype=np.float32))
+    assert store.read(keys[:1])[0, 0] == -0.5 and twin.read(keys[:1])[0, 0] == 9.0
+    a, b = store.arrays(), copy.deepcopy(store).arrays()
+    assert all(np.array_equal(a[k], b[k]) for k in a)
