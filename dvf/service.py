@@ -11,9 +11,8 @@ import time
 import uuid
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import zenoh
 
@@ -35,9 +34,11 @@ CLOSE_TIMEOUT_S = 5.0  # s the session's close may take on the way out
 Handler = Callable[[wire.Msg, str], None]  # (message, key it came on)
 
 
-@dataclass(frozen=True)
-class Item:
-    """One sample pulled from the inbox: its subscription tag, key, payload, and whether it is a delete."""
+class Item(NamedTuple):
+    """One sample pulled from the inbox: its subscription tag, key, payload, and whether it is a delete.
+
+    A named tuple, not a dataclass: zenoh's threads build one per sample while holding the GIL.
+    """
 
     tag: str
     key: str
