@@ -243,25 +243,6 @@ def _parts(c: Circuit, level: np.ndarray, in_service: np.ndarray | None, dense: 
     return level, mask, out
 
 
-def assemble(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Nodal conductance matrices (B, N, N) over distributors and injected currents (B, N) for levels (B, L)."""
-    _, _, (_, rhs, _, gm) = _parts(c, level, in_service, True)
-    return gm, rhs
-
-
-def assemble_parts(c: Circuit, level: np.ndarray,
-                   in_service: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The nodal system's diagonal (B, N), injected currents (B, N) and line conductances (B, L)."""
-    _, _, (diag, rhs, g, _) = _parts(c, level, in_service, False)
-    return diag, rhs, g[:, :-1]
-
-
-def solve_tree(plan: TreePlan, diag: np.ndarray, rhs: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """Distributor voltages (B, N) of a forest's nodal system (see _solve_tree) from its parts."""
-    return _solve_tree(diag, rhs, g, plan.roots, plan.node, plan.parent, plan.line, plan.wave_start,
-                       compiled=compiled_for(diag.shape[0]))
-
-
 def solve(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None,
           compiled: bool | None = None) -> np.ndarray:
     """Bus voltages (B, n_bus) in volts for resistor levels (B, L): distributors, cities, providers.
