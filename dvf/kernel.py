@@ -1,16 +1,17 @@
 """One source per numerical kernel, run compiled by numba for a batch or interpreted for a batch of one.
 
 A kernel is a plain Python function of arrays written with explicit loops. The engine's batches call
-its numba compilation (``@njit(cache=True)``), where the loop costs nothing; a node or plant process,
-which steps one run, calls the same source interpreted and never loads numba (whose LLVM adds about
-150 MiB and 0.3 s to a process). Both paths do the same IEEE-754 double operations in the same order
+its numba compilation (``@njit(cache=True)``), where the loop costs nothing; a node process, which
+steps one run, calls the same source interpreted and never loads numba (whose LLVM adds about 100 MiB
+and 0.3 s to a process). The plant process asks for the compiled form of its one run (PlantSim).
+Both paths do the same IEEE-754 double operations in the same order
 (numba compiles without fast-math, so nothing is fused or reordered): the equality tests between the
 engine and the distributed run check this bit for bit.
 
 Rules for a kernel's source, so that both paths give the same bits: read array elements into Python
 floats with ``float()`` (a numpy float32 scalar would otherwise keep float32 arithmetic in the
 interpreter and not in numba) and round to float32 with ``np.float32()``. A kernel may call another
-kernel that its module holds under a plain name (``from plant.physics import assemble_k``): the
+kernel that its module holds under a plain name (``spaces._observe`` calls ``_line_states``): the
 compiled form then calls the other's compiled form, so a few fused kernels make a tick.
 """
 
@@ -60,6 +61,6 @@ def kernel(fn: Callable[..., Any]) -> Kernel:
     return Kernel(fn)
 
 
-def compiled_for(batch: int) -> bool:
-    """Whether a batch of this many runs calls the compiled form: any batch but one."""
-    return batch != 1
+def compiled_for(batch: int, override: bool | None = None) -> bool:
+    """Whether a batch of this many runs calls the compiled form: any batch but one, unless `override` says."""
+    return batch != 1 if override is None else override

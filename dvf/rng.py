@@ -61,10 +61,11 @@ def uniform(seed, trial, stream, node, tick, idx=0) -> np.ndarray:
 
 @kernel
 def _mix1(z):
-    z = z + np.uint64(0x9E3779B97F4A7C15)
-    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    return z ^ (z >> np.uint64(31))
+    """mix() of one uint64."""
+    z = z + _GOLDEN
+    z = (z ^ (z >> _S30)) * _M1
+    z = (z ^ (z >> _S27)) * _M2
+    return z ^ (z >> _S31)
 
 
 @kernel
@@ -74,7 +75,7 @@ def _uniform_ticks(keys, tick0, n_ticks):
         tk = np.uint64(tick0 + t)
         for k in range(keys.size):
             h = _mix1(_mix1(keys[k] ^ tk) ^ np.uint64(0))
-            out[t, k] = float(h >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+            out[t, k] = float(h >> _S11) * _TO_UNIT
     return out
 
 

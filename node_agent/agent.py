@@ -159,9 +159,7 @@ class TabularAgents:
         if not self.timeline.learns(tick):
             return
         if self.sparse is not None:
-            terms = [ql.weighted_sum(w, x) if idx.size == 0 else ql.weighted_sum_sparse(idx, w, x)
-                     for (idx, w), x in ((w_r, r), (w_v, v))]
-            self.learn(tick, s, a, *terms)
+            self.learn(tick, s, a, ql.weighted_sum_sparse(*w_r, r), ql.weighted_sum_sparse(*w_v, v))
             return
         ql.learn(self.q, self.layout, s, a, w_r, r, w_v, v, self.timeline.learning.gamma, self.timeline.alpha(tick),
                  self.timeline.bootstraps(tick), self.updated)

@@ -157,7 +157,8 @@ def sparse_weights(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def weighted_sum_sparse(idx: np.ndarray, w_k: np.ndarray, x: np.ndarray) -> np.ndarray:
     """weighted_sum over the nonzero weights only (sparse_weights), at O(B N K) instead of O(B N^2).
 
-    The same terms in the same ascending order, so the same sums (a zero may differ in sign).
+    The same terms in the same ascending order, so the same sums (a zero may differ in sign). With
+    idx = DENSE, w_k is a dense (B, N, N) and this is weighted_sum.
     """
     x = np.ascontiguousarray(x, dtype=np.float64)
     return _weighted(idx, np.ascontiguousarray(w_k), x, compiled=compiled_for(x.shape[0]))

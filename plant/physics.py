@@ -239,7 +239,7 @@ def _parts(c: Circuit, level: np.ndarray, in_service: np.ndarray | None, dense: 
     mask = c.all_in_service if in_service is None else np.ascontiguousarray(in_service, dtype=np.float64)
     out = _assemble(level, mask, c.line_level_s, c.city_line, c.city_series_s, c.diag_lines, c.feed_lines,
                     c.feed_volt, c.offdiag_flat, c.offdiag_line, c.n_dist, dense,
-                    compiled=compiled_for(level.shape[0]) if compiled is None else compiled)
+                    compiled=compiled_for(level.shape[0], compiled))
     return level, mask, out
 
 
@@ -253,7 +253,7 @@ def solve(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None,
     kernels' form (default: compiled for any batch but one; the same bits either way).
     """
     level, mask, (diag, rhs, g, gm) = _parts(c, np.atleast_2d(level), in_service, c.tree is None, compiled)
-    compiled = compiled_for(level.shape[0]) if compiled is None else compiled
+    compiled = compiled_for(level.shape[0], compiled)
     if c.tree is not None:
         t = c.tree
         v_dist = _solve_tree(diag, rhs, g, t.roots, t.node, t.parent, t.line, t.wave_start, compiled=compiled)
@@ -325,7 +325,7 @@ def apply_requests(level: np.ndarray, requests: np.ndarray, views_on_line: np.nd
     """(B, L) resistor levels after arbitrating per-view requests (B, V) and moving (arbitrate, then move)."""
     req = np.ascontiguousarray(requests, dtype=np.int64)
     return _apply_requests(level, req, views_on_line, n_levels,
-                           compiled=compiled_for(req.shape[0]) if compiled is None else compiled)
+                           compiled=compiled_for(req.shape[0], compiled))
 
 
 def move(level: np.ndarray, change: np.ndarray, n_levels: int) -> np.ndarray:

@@ -100,4 +100,3 @@ def warm_kernels() -> None:
     sim = PlantSim(load_grid("B"), 0, np.array([0]), memo_solve=True, compiled=True)
     sim.reset(0)
     sim.apply(np.zeros((1, sim.views.owner.size), dtype=np.int64), 0)
-    sim.restore(sim.level, sim.v_bus, sim.line_state)

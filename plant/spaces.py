@@ -153,7 +153,7 @@ def observe(vw: ViewIndex, grid: Grid, v_bus: np.ndarray, v_bus_prev: np.ndarray
     return _observe(v_bus, v_bus if v_bus_prev is None else v_bus_prev, v_bus_prev is not None, level,
                     vw.own_bus, vw.other_bus, vw.line, vw.n_item2, vw.is_dd, vw.is_city, vw.city_v_des_volt,
                     vw.same_tol_volt, vw.n_levels, vw.owner, vw.state_mult, vw.n_nodes, grid.n_dist, grid.city_owner,
-                    grid.city_v_des_volt, compiled=compiled_for(level.shape[0]) if compiled is None else compiled)
+                    grid.city_v_des_volt, compiled=compiled_for(level.shape[0], compiled))
 
 
 def decode_states(vw: ViewIndex, s: np.ndarray) -> np.ndarray:
