@@ -27,6 +27,8 @@ TOPOLOGIES = ("auto", "mesh", "router")
 # auto: a peer mesh up to this many distributors, clients of one router beyond (README "Large grids":
 # an idle mesh's keep-alive traffic grows with the square of its processes, a router's linearly).
 MESH_MAX_DISTRIBUTORS = 16
+# auto: one distributor per node process up to MESH_MAX_DISTRIBUTORS, beyond that this many per process.
+AUTO_NODES_PER_PROCESS = 16
 
 
 def topology_of(grid: str, topology: str) -> str:
@@ -36,11 +38,18 @@ def topology_of(grid: str, topology: str) -> str:
     return "mesh" if load_grid(grid).n_dist <= MESH_MAX_DISTRIBUTORS else "router"
 
 
-def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str, topology: str = "mesh") -> list[dict]:
+def node_groups(distributors: list[str], per_process: int) -> list[list[str]]:
+    """The distributors split in grid order into node processes of at most `per_process` each (0: auto)."""
+    k = per_process or (1 if len(distributors) <= MESH_MAX_DISTRIBUTORS else AUTO_NODES_PER_PROCESS)
+    return [distributors[i : i + k] for i in range(0, len(distributors), k)]
+
+
+def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str, topology: str = "mesh",
+                  per_process: int = 1) -> list[dict]:
     """[{role, id, argv}] of every process of a local run; any can be restarted by hand from argv.
 
     mesh: every process a peer, the orchestrator listening on `endpoint`; router: a `dvf router` on
-    `endpoint` first, every process its client.
+    `endpoint` first, every process its client. A node process runs `per_process` distributors (0: auto).
     """
     g = load_grid(grid)
     py = [sys.executable, "-m"]
@@ -53,16 +62,20 @@ def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str, to
     rows += [{"role": "orchestrator", "id": "orchestrator",
               "argv": [*py, "orchestrator", *common, *hub, "--out", str(out_dir)]},
              {"role": "plant", "id": "plant", "argv": [*py, "plant", *common, *peer]}]
-    rows += [{"role": "node", "id": d, "argv": [*py, "node_agent", "--id", d, *common, *peer]} for d in g.distributors]
+    rows += [{"role": "node", "id": ds[0] if len(ds) == 1 else f"{ds[0]}-{ds[-1]}",
+              "argv": [*py, "node_agent", "--id", ",".join(ds), *common, *peer]}
+             for ds in node_groups(list(g.distributors), per_process)]
     return rows
 
 
-def up(grid: str, common: list[str], out_dir: Path, endpoint: str | None = None, topology: str = "mesh") -> int:
+def up(grid: str, common: list[str], out_dir: Path, endpoint: str | None = None, topology: str = "mesh",
+       per_process: int = 1) -> int:
     """Run every process of one run until the orchestrator ends; returns its exit code."""
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in ("events.jsonl", "summary.json"):  # an earlier run's files in the same directory
         (out_dir / stale).unlink(missing_ok=True)
-    return _launch(process_table(grid, common, out_dir, endpoint or free_tcp_endpoint(), topology), out_dir)
+    rows = process_table(grid, common, out_dir, endpoint or free_tcp_endpoint(), topology, per_process)
+    return _launch(rows, out_dir)
 
 
 def resume(out_dir: Path) -> int:
@@ -218,7 +231,10 @@ def _up_new(args: argparse.Namespace) -> int:
         ckpt = Path(args.out) / "checkpoints"
         shutil.rmtree(ckpt, ignore_errors=True)
         args.checkpoint_dir = str(ckpt)
-    return up(rc.grid_file, flags.common_argv(args), Path(args.out), topology=topology_of(rc.grid_file, args.topology))
+    if args.nodes_per_process < 0:
+        raise UsageError(f"--nodes-per-process {args.nodes_per_process}: give 0 (auto) or a positive count")
+    return up(rc.grid_file, flags.common_argv(args), Path(args.out), topology=topology_of(rc.grid_file, args.topology),
+              per_process=args.nodes_per_process)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -230,4 +246,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--topology", default="auto", choices=TOPOLOGIES,
                    help=f"mesh: every process a Zenoh peer; router: a dvf router and its clients; auto: mesh up to "
                         f"{MESH_MAX_DISTRIBUTORS} distributors, router beyond (default auto)")
+    p.add_argument("--nodes-per-process", type=int, default=0, metavar="K",
+                   help=f"distributors per node process, a thread each on one session; 0: auto (1 up to "
+                        f"{MESH_MAX_DISTRIBUTORS} distributors, {AUTO_NODES_PER_PROCESS} beyond; default 0)")
     p.set_defaults(func=cmd_up)

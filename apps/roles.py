@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from apps import flags
+from dvf.errors import UsageError
 from plant.grid import load_grid
 
 
@@ -21,8 +22,19 @@ def cmd_node(args: argparse.Namespace) -> int:
     from node_agent.service import main
 
     rc = flags.run_config(args)
-    load_grid(rc.grid_file).node_index(args.id)
-    return main(flags.transport_config(args), rc, args.id)
+    names = node_ids(args.id)
+    g = load_grid(rc.grid_file)
+    for name in names:
+        g.node_index(name)
+    return main(flags.transport_config(args), rc, names)
+
+
+def node_ids(arg: list[str]) -> list[str]:
+    """The distributors of `--id D1 --id D2` or `--id D1,D2` in order; UsageError for an empty or repeated one."""
+    names = [x.strip() for a in arg for x in a.split(",")]
+    if not all(names) or len(set(names)) != len(names):
+        raise UsageError(f"--id {','.join(names)}: give distinct distributor ids, e.g. --id D1 or --id D1,D2")
+    return names
 
 
 def cmd_orchestrator(args: argparse.Namespace) -> int:
@@ -47,7 +59,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_plant, end_process=True)
 
     p = sub.add_parser("node", help="one distributor process of a distributed run")
-    p.add_argument("--id", required=True, help="distributor id, e.g. D2")
+    p.add_argument("--id", required=True, action="append",
+                   help="distributor id, e.g. D2; several (--id D1,D2 or repeated) run in one process, a thread each")
     flags.add_run(p)
     flags.add_transport(p)
     p.set_defaults(func=cmd_node, end_process=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import heapq
 import os
 import queue
 import resource
@@ -10,9 +11,9 @@ import threading
 import time
 import uuid
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from pathlib import Path
-from typing import ClassVar, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import zenoh
 
@@ -32,11 +33,14 @@ DUPLICATE_GRACE_S = 5.0
 CLOSE_TIMEOUT_S = 5.0  # s the session's close may take on the way out
 
 Handler = Callable[[wire.Msg, str], None]  # (message, key it came on)
+# A role's work as steps: each yield says "handle my inbox for at most this many seconds, then resume me".
+Steps = Generator[float, None, Any]
 
 
 class Item(NamedTuple):
-    """One sample pulled from the inbox: its subscription tag, key, payload, and whether it is a delete.
+    """One sample pulled from the inbox: its subscription tag, key, payload, delete flag and owner.
 
+    The owner is the service that subscribed (several share one inbox in a group, serve_group).
     A named tuple, not a dataclass: zenoh's threads build one per sample while holding the GIL.
     """
 
@@ -44,6 +48,7 @@ class Item(NamedTuple):
     key: str
     payload: bytes
     delete: bool
+    owner: int = 0
 
 
 class Service:
@@ -54,14 +59,17 @@ class Service:
     needs in order to exit at all.
     """
 
-    def __init__(self, tc: TransportConfig, run: str, role: str, ident: str) -> None:
+    def __init__(self, tc: TransportConfig, run: str, role: str, ident: str, session: zenoh.Session | None = None,
+                 inbox: queue.SimpleQueue[Item] | None = None, owner: int = 0) -> None:
         self.keys = wire.Keys(run)
         self.role, self.ident = role, ident
         # Start time first, so that of two instances of one process the older sorts first.
         self.instance = f"{time.time_ns():016x}{uuid.uuid4().hex[:8]}"
         self.tc = tc
         self.session: zenoh.Session | None = None
-        self._q: queue.SimpleQueue[Item] = queue.SimpleQueue()
+        self._shared = session  # a session the services of a group share; serve_group closes it
+        self._q: queue.SimpleQueue[Item] = queue.SimpleQueue() if inbox is None else inbox
+        self.owner = owner  # this service's mark on the items of a shared inbox
         self._entities: list = []
         self._pubs: dict[str, zenoh.Publisher] = {}
         self.bad: Counter[str] = Counter()  # dropped messages by reason
@@ -71,7 +79,7 @@ class Service:
         self._on_member: Callable[[Change], None] | None = None
 
     def __enter__(self) -> Service:
-        self.session = open_session(self.tc)
+        self.session = self._shared if self._shared is not None else open_session(self.tc)
         return self
 
     def __exit__(self, *exc) -> None:
@@ -86,7 +94,7 @@ class Service:
                     e.undeclare()
                 except Exception:  # noqa: BLE001,S110 - best effort on the way out
                     pass
-            if session is not None:
+            if session is not None and self._shared is None:
                 session.close()
 
         # A daemon thread with a deadline: a process that has done its work must end even if zenoh's
@@ -101,10 +109,10 @@ class Service:
     # ---- receiving ---------------------------------------------------------------------------
     def subscribe(self, key: str, tag: str) -> None:
         """Deliver samples on `key` to the inbox under `tag`."""
-        q = self._q
+        q, owner = self._q, self.owner
 
         def cb(s: zenoh.Sample) -> None:
-            q.put(Item(tag, str(s.key_expr), s.payload.to_bytes(), False))
+            q.put(Item(tag, str(s.key_expr), s.payload.to_bytes(), False, owner))
 
         # indirect=False: run on zenoh's own thread (no extra Python thread and wake-up per sample);
         # safe because the callback only enqueues.
@@ -112,19 +120,22 @@ class Service:
 
     def watch_liveliness(self, key: str, tag: str = "alive") -> None:
         """Deliver liveliness joins (and leaves, as deletes) under `key`, present ones first."""
-        q = self._q
+        q, owner = self._q, self.owner
 
         def cb(s: zenoh.Sample) -> None:
-            q.put(Item(tag, str(s.key_expr), b"", s.kind == zenoh.SampleKind.DELETE))
+            q.put(Item(tag, str(s.key_expr), b"", s.kind == zenoh.SampleKind.DELETE, owner))
 
         self._entities.append(self.session.liveliness().declare_subscriber(
             key, zenoh.handlers.Callback(cb, indirect=False), history=True))
 
+    def beat(self) -> None:
+        """Touch the health file when due (a router is healthy while up; anyone else needs a link)."""
+        if self.heartbeat.due():
+            self.heartbeat.beat(self.tc.mode == "router" or has_links(self.session))
+
     def get(self, timeout: float) -> Item | None:
         """Next inbox item, or None after `timeout` seconds."""
-        if self.heartbeat.due():
-            # A router is up while its session is; anyone else needs a link to the grid.
-            self.heartbeat.beat(self.tc.mode == "router" or has_links(self.session))
+        self.beat()
         try:
             return self._q.get(timeout=max(0.0, timeout))
         except queue.Empty:
@@ -268,20 +279,24 @@ class Role:
                 "rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
 
     def run(self) -> int:
-        """start(), ticks(), stop(); returns stop()'s exit code (0 if the run never got going)."""
+        """start(), ticks(), stop() in this thread; returns stop()'s exit code (0 if the run never got going)."""
+        return drive(self.steps(), self.svc)
+
+    def steps(self) -> Steps:
+        """run() as steps, which serve_group interleaves with other roles' (start and ticks may be steps too)."""
         try:
             try:
-                if not self.start():
+                if not (yield from as_steps(self.start())):
                     return 0
                 self._started = (cpu_seconds(), process_age_s())
             except Hold as h:
-                self._recover(h.epoch)
+                yield from self._recover(h.epoch)
             while True:
                 try:
-                    self.ticks()
+                    yield from as_steps(self.ticks())
                     break
                 except Hold as h:
-                    self._recover(h.epoch)
+                    yield from self._recover(h.epoch)
             return self.stop()
         finally:
             self.save_checkpoint()  # also on SIGTERM/SIGINT: nothing learned is lost
@@ -301,16 +316,16 @@ class Role:
             self._go = m.tick
         return True
 
-    def _recover(self, epoch: int) -> None:
+    def _recover(self, epoch: int) -> Steps:
         """Take part in recoveries from `epoch` on (a newer hold starts over) until a go or a stop."""
         while True:
             try:
-                self._recover_once(epoch)
+                yield from self._recover_once(epoch)
                 return
             except Hold as h:
                 epoch = h.epoch
 
-    def _recover_once(self, epoch: int) -> None:
+    def _recover_once(self, epoch: int) -> Steps:
         """Report the snapshots held, roll back to the tick the orchestrator names, wait for its go."""
         self.epoch, self._rollback = epoch, None
         deadline, last = time.monotonic() + self.rc.give_up_s, 0.0
@@ -319,7 +334,7 @@ class Role:
                 self.svc.log(epoch, "holding", epoch=epoch, snapshots=self.ckpt.snapshots())
                 last = time.monotonic()
             self._recovery_deadline(deadline, epoch, "rollback")
-            self.svc.pump(0.05)
+            yield 0.05
         if self.stopped:
             return
         tick = self._rollback[1]
@@ -331,7 +346,7 @@ class Role:
                 self.svc.log(tick, "rolled-back", epoch=epoch)
                 last = time.monotonic()
             self._recovery_deadline(deadline, epoch, "go")
-            self.svc.pump(0.05)
+            yield 0.05
 
     def _recovery_deadline(self, deadline: float, epoch: int, what: str) -> None:
         if time.monotonic() > deadline:
@@ -346,11 +361,11 @@ class Role:
         """The processes ("role/id") this one sends to or hears from directly."""
         return []
 
-    def start(self) -> bool:
+    def start(self) -> bool | Steps:
         """Subscribe, announce, meet the peers; whether the run got going (False: stopped first)."""
         raise NotImplementedError
 
-    def ticks(self) -> None:
+    def ticks(self) -> None | Steps:
         """Run the ticks until the end of the run or a stop."""
         raise NotImplementedError
 
@@ -363,12 +378,16 @@ class Role:
 
     def wait(self, ready: Callable[[], bool], timeout_s: float) -> bool:
         """Handle messages until ready() holds, the role is stopped or `timeout_s` pass; returns ready()."""
+        return drive(self.wait_steps(ready, timeout_s), self.svc)
+
+    def wait_steps(self, ready: Callable[[], bool], timeout_s: float) -> Steps:
+        """wait() as steps (a role run in a group never blocks its thread)."""
         deadline = time.monotonic() + timeout_s
         while not ready():
             left = deadline - time.monotonic()
             if self.stopped or left <= 0:
                 return False
-            self.svc.pump(min(left, 0.5))
+            yield min(left, 0.5)
         return True
 
     def duplicate(self) -> bool:
@@ -401,6 +420,155 @@ def serve(make: Callable[[Service], Role], tc: TransportConfig, rc: RunConfig, r
             return run_profiled(make(svc).run, profile_name)
     except Stop:
         return stopped_code
+
+
+def as_steps(result: Any) -> Steps:
+    """A role method's result as steps: its own if it has them (a generator), else none."""
+    if isinstance(result, Generator):
+        return (yield from result)
+    return result
+
+
+def drive(steps: Steps, svc: Service) -> Any:
+    """Run steps in this thread: each yield handles one inbox item (or waits that long) before resuming.
+
+    An error raised by a handler (a Hold, or Stop from a signal) goes into the steps where they wait,
+    as if raised there, so their `finally` and `except` see it.
+    """
+    try:
+        timeout = next(steps)
+        while True:
+            try:
+                svc.pump(timeout)
+            except BaseException as e:  # noqa: BLE001 - handed to the steps, which may take it
+                timeout = steps.throw(e)
+            else:
+                timeout = steps.send(None)
+    except StopIteration as e:
+        return e.value
+
+
+def serve_group(make: Callable[[Service, str], Role], tc: TransportConfig, rc: RunConfig, role: str,
+                idents: list[str], profile_name: str, stopped_code: int = 0) -> int:
+    """Run several roles in one process and one thread, on one shared session (`dvf node --id D1,D2`).
+
+    Each role has its own service (routes, token, log, counters) as if alone in its process, so the
+    wire sees the same messages; the services share one inbox, and each item resumes only the role
+    whose service subscribed. The first error, SIGTERM or Ctrl-C stops them all; each saves its
+    checkpoint on the way out.
+    """
+    install_signal_handlers()
+    try:
+        session = open_session(tc)
+    except Stop:
+        return stopped_code
+    inbox: queue.SimpleQueue[Item] = queue.SimpleQueue()
+    services = [Service(tc, rc.run_id, role, ident, session=session, inbox=inbox, owner=k)
+                for k, ident in enumerate(idents)]
+    try:
+        for svc in services:
+            svc.__enter__()
+        group = Group(services, [make(svc, ident) for svc, ident in zip(services, idents, strict=True)])
+        return run_profiled(group.run, profile_name)
+    except Stop:
+        return stopped_code
+    finally:
+        for svc in services:
+            svc.__exit__(None, None, None)
+        closer = threading.Thread(target=session.close, name="zenoh-close", daemon=True)
+        closer.start()
+        closer.join(CLOSE_TIMEOUT_S)
+
+
+class Group:
+    """Roles whose steps take turns in one thread, resumed by their own inbox items or their timeouts."""
+
+    def __init__(self, services: list[Service], roles: list[Role]) -> None:
+        self.services, self.roles = services, roles
+        self.steps: dict[int, Steps] = {}
+        self.due: dict[int, float] = {}  # role -> monotonic time its current wait ends
+        self._heap: list[tuple[float, int]] = []  # (time, role) of every wait; stale where due differs
+        self.results: dict[int, Any] = {}  # role -> exit code, or the exception it ended with
+
+    def run(self) -> int:
+        """Every role to its end; the first error (re-raised) or Stop ends the others too."""
+        for k, r in enumerate(self.roles):
+            self.steps[k] = r.steps()
+            self._advance(k, None)
+        try:
+            while self.steps:
+                self._expire()
+                if not self.steps:
+                    break
+                self.services[0].beat()
+                item = self._get(self._next_due() - time.monotonic())
+                if item is not None and item.owner in self.steps:
+                    try:
+                        self.services[item.owner].dispatch(item)
+                    except BaseException as e:  # noqa: BLE001 - handed to that role's steps
+                        self._advance(item.owner, e)
+                    else:
+                        self._advance(item.owner, None)
+        except Stop as e:
+            self._end_all(e)
+        errors = [e for e in self.results.values() if isinstance(e, BaseException) and not isinstance(e, Stop)]
+        if errors:
+            raise errors[0]
+        stopped = any(isinstance(e, Stop) for e in self.results.values())
+        return 0 if stopped else max((c for c in self.results.values() if isinstance(c, int)), default=0)
+
+    def _expire(self) -> None:
+        """Resume every role whose wait has run out."""
+        now = time.monotonic()
+        while self._heap and self._heap[0][0] <= now:
+            t, k = heapq.heappop(self._heap)
+            if self.due.get(k) == t:
+                self._advance(k, None)
+
+    def _next_due(self) -> float:
+        """When the next wait runs out."""
+        while self._heap and self.due.get(self._heap[0][1]) != self._heap[0][0]:
+            heapq.heappop(self._heap)
+        return self._heap[0][0] if self._heap else time.monotonic()
+
+    def _get(self, timeout: float) -> Item | None:
+        try:
+            return self.services[0]._q.get(timeout=min(max(0.0, timeout), 0.5))
+        except queue.Empty:
+            return None
+
+    def _advance(self, k: int, error: BaseException | None) -> None:
+        """Resume role k (throwing `error` into it); note when it ends, and end the others if it failed."""
+        if k not in self.steps:
+            return  # ended while others were being resumed
+        try:
+            timeout = self.steps[k].send(None) if error is None else self.steps[k].throw(error)
+        except StopIteration as e:
+            self._done(k, e.value)
+        except BaseException as e:  # noqa: BLE001 - a role's error ends the group; run() re-raises it
+            self._done(k, e)
+            self._end_all(e if isinstance(e, Stop) else Stop(f"{self.roles[k].ident} failed"))
+        else:
+            self.due[k] = due = time.monotonic() + timeout
+            heapq.heappush(self._heap, (due, k))
+
+    def _done(self, k: int, result: Any) -> None:
+        self.results[k] = result
+        self.steps.pop(k, None)
+        self.due.pop(k, None)
+
+    def _end_all(self, stop: Stop) -> None:
+        """Stop every role still running (each saves its checkpoint)."""
+        for k in list(self.steps):
+            try:
+                self.steps[k].throw(stop)
+            except StopIteration as e:
+                self._done(k, e.value)
+            except BaseException as e:  # noqa: BLE001
+                self._done(k, e)
+            else:  # it ignored the stop: close it (its finally runs)
+                self.steps[k].close()
+                self._done(k, stop)
 
 
 def run_profiled(fn, name: str):

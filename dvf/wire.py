@@ -218,46 +218,79 @@ def _is_int(x: Any) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
 
 
-def _is_number(x: Any) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+# One plain decoder per field type (a decode is on every message's path): each returns the field's
+# value, or _BAD. Exact type tests: msgpack gives plain int, float, bool, str, list and dict, and a
+# bool is no int here. Float fields accept ints; lists become tuples.
+_BAD = object()
+_MISSING = object()
 
 
-def _is_line(x: Any) -> bool:
-    return isinstance(x, list | tuple) and len(x) == 3 and _is_int(x[0]) and _is_number(x[1]) and _is_int(x[2])
+def _int(v: Any) -> Any:
+    return v if type(v) is int else _BAD
 
 
-# base type -> (check, convert, what it must be)
-_SCALARS: dict[str, tuple[Any, Any, str]] = {
-    "int": (_is_int, int, "int"),
-    "float": (_is_number, float, "a finite number"),
-    "bool": (lambda x: isinstance(x, bool), bool, "bool"),
-    "str": (lambda x: isinstance(x, str), str, "str"),
-    "dict": (lambda x: isinstance(x, dict), dict, "a map"),
+def _float(v: Any) -> Any:
+    return float(v) if (type(v) is float or type(v) is int) and math.isfinite(v) else _BAD
+
+
+def _of_type(t: type):
+    return lambda v: v if type(v) is t else _BAD
+
+
+def _sequence(v: Any) -> bool:
+    return type(v) is list or type(v) is tuple
+
+
+def _ints(v: Any) -> Any:
+    if not _sequence(v):
+        return _BAD
+    for x in v:
+        if type(x) is not int:
+            return _BAD
+    return tuple(v)
+
+
+def _floats(v: Any) -> Any:
+    if not _sequence(v):
+        return _BAD
+    out = tuple(_float(x) for x in v)
+    return _BAD if _BAD in out else out
+
+
+def _strs(v: Any) -> Any:
+    return tuple(v) if _sequence(v) and all(type(x) is str for x in v) else _BAD
+
+
+def _lines(v: Any) -> Any:
+    if not _sequence(v):
+        return _BAD
+    out = []
+    for x in v:
+        if not (_sequence(x) and len(x) == 3 and type(x[0]) is int and type(x[2]) is int):
+            return _BAD
+        volt = _float(x[1])
+        if volt is _BAD:
+            return _BAD
+        out.append((x[0], volt, x[2]))
+    return tuple(out)
+
+
+# annotation -> (decoder, what a value must be)
+_DECODERS: dict[str, tuple[Any, str]] = {
+    "int": (_int, "int"),
+    "float": (_float, "a finite number"),
+    "bool": (_of_type(bool), "bool"),
+    "str": (_of_type(str), "str"),
+    "dict": (_of_type(dict), "a map"),
+    "tuple[int, ...]": (_ints, "a list of int"),
+    "tuple[float, ...]": (_floats, "a list of finite numbers"),
+    "tuple[str, ...]": (_strs, "a list of str"),
+    "tuple[tuple[int, float, int], ...]": (_lines, "a list of [line, finite volt, level]"),
 }
-_LISTS: dict[str, tuple[Any, Any, str]] = {
-    "tuple[int, ...]": (_is_int, int, "a list of int"),
-    "tuple[float, ...]": (_is_number, float, "a list of finite numbers"),
-    "tuple[str, ...]": (lambda x: isinstance(x, str), str, "a list of str"),
-    "tuple[tuple[int, float, int], ...]": (_is_line, lambda x: (int(x[0]), float(x[1]), int(x[2])),
-                                            "a list of [line, finite volt, level]"),
+# (name, optional, decoder, what it must be) of each kind's body fields.
+_FIELDS: dict[type[Msg], tuple[tuple[str, bool, Any, str], ...]] = {
+    cls: tuple((name, optional, *_DECODERS[base]) for name, base, optional in spec) for cls, spec in _SPECS.items()
 }
-
-
-def _field_check(cls: type[Msg], name: str, base: str, optional: bool, value: Any) -> Any:
-    """The decoded value of one field (float fields accept ints, optional ones None)."""
-    if value is None:
-        if optional:
-            return None
-        raise WireError("field-type", f"{cls.KIND}: field '{name}' is null")
-    if base in _SCALARS:
-        ok, conv, what = _SCALARS[base]
-        if not ok(value):
-            raise WireError("field-type", f"{cls.KIND}: field '{name}' must be {what}")
-        return conv(value)
-    ok, conv, what = _LISTS[base]
-    if not isinstance(value, list | tuple) or not all(ok(x) for x in value):
-        raise WireError("field-type", f"{cls.KIND}: field '{name}' must be {what}")
-    return tuple(conv(x) for x in value)
 
 
 def _plain_data(value: Any, depth: int, budget: list[int]) -> bool:
@@ -329,9 +362,19 @@ def decode(data: bytes, run: str | None = None, kind: type[Msg] | None = None) -
     if run is not None and hdr_run != run:
         raise WireError("other-run", f"{cls.KIND}: for run {hdr_run!r}, not {run!r}")
     kw: dict[str, Any] = {"run": hdr_run, "tick": tick, "sender": sender}
-    for name, base, optional in _SPECS[cls]:
-        if name not in doc:
+    for name, optional, dec, what in _FIELDS[cls]:
+        value = doc.get(name, _MISSING)
+        if value is _MISSING:
             raise WireError("missing-field", f"{cls.KIND}: missing field '{name}'")
-        kw[name] = _field_check(cls, name, base, optional, doc[name])
+        if value is None:
+            if not optional:
+                raise WireError("field-type", f"{cls.KIND}: field '{name}' is null")
+        elif (value := dec(value)) is _BAD:
+            raise WireError("field-type", f"{cls.KIND}: field '{name}' must be {what}")
+        kw[name] = value
     _check_body(cls, kw)
-    return cls(**kw)
+    # Every field is checked and converted above: fill the frozen dataclass without its __init__ (which
+    # sets each field through object.__setattr__, twice the cost of the checks).
+    msg = object.__new__(cls)
+    msg.__dict__.update(kw)
+    return msg

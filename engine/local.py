@@ -11,7 +11,7 @@ from dvf.config import ExperimentConfig
 from dvf.ticks import Timeline, act_and_value
 from node_agent import qlearning as ql
 from node_agent.agent import TabularAgents
-from node_agent.weights import weight_matrices
+from node_agent.weights import SPARSE_WEIGHTS_MIN_DIST, weight_matrices
 from plant import spaces, topology
 from plant.grid import Grid
 from plant.sim import PlantSim
@@ -24,8 +24,6 @@ class RunSpec:
     algorithm: str
     trial: int
 
-
-SPARSE_WEIGHTS_MIN_DIST = 24  # distributors from which F is summed over neighbours only (bench/scale.py)
 
 
 class LocalEngine:

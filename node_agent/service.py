@@ -10,12 +10,12 @@ import numpy as np
 from dvf import wire
 from dvf.config import RunConfig
 from dvf.membership import Change
-from dvf.service import HELLO_EVERY_S, Role, RunError, Service, serve
+from dvf.service import HELLO_EVERY_S, Role, RunError, Service, Steps, serve, serve_group
 from dvf.ticks import Timeline, act_and_value
 from dvf.transport import TransportConfig
+from node_agent import qlearning as ql
 from node_agent.agent import TabularAgents
-from node_agent.qlearning import weighted_sum
-from node_agent.weights import needs_neighbours, weight_rows
+from node_agent.weights import SPARSE_WEIGHTS_MIN_DIST, needs_neighbours, weight_rows
 from plant import spaces, topology
 from plant.grid import load_grid
 
@@ -52,7 +52,7 @@ class Node(Role):
         self.max_reward = 1.01 * spaces.max_step_cost(g)
         self.max_value = self.max_reward / (1.0 - rc.experiment.learning.gamma)
         self._linked_at: tuple[int | None, set[str]] = (None, set())
-        self._rows: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
+        self._rows: dict[tuple[int, ...], tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]] = {}
         self.member_from: dict[str, int] = {}  # neighbour -> first tick it takes part in
         self.obs: dict[int, wire.Obs] = {}
         self.nb: dict[int, dict[str, wire.Neighbour]] = {}
@@ -203,7 +203,7 @@ class Node(Role):
         return [j for j in self.neighbours if j in linked and j in self.member_from and self.member_from[j] <= t]
 
     # ---- the run -------------------------------------------------------------------------------
-    def start(self) -> bool:
+    def start(self) -> Steps:
         """Subscribe, announce, meet the orchestrator, the plant and every neighbour, join at the plant's tick."""
         svc, keys = self.svc, self.keys
         svc.route(keys.obs(self.name), wire.Obs, "plant", self._on_obs)
@@ -221,13 +221,13 @@ class Node(Role):
             # Every neighbour takes part from tick 0 to the end; the run starts by the orchestrator's first
             # recovery (to tick 0, or to the snapshots of a resumed run): _meet_peers ends by its hold.
             self.member_from = dict.fromkeys(self.neighbours, 0)
-        if not self._meet_peers():
+        if not (yield from self._meet_peers()):
             return False
         # Neighbours present at the start take part from tick 0.
         for j in self.neighbours:
             if svc.members.alive(f"node/{j}"):
                 self.member_from[j] = 0
-        if not self._wait_or_give_up(lambda: bool(self.obs), "the first observation from the plant"):
+        if not (yield from self._wait_or_give_up(lambda: bool(self.obs), "the first observation from the plant")):
             return False
         self.t = max(self.obs)  # a late joiner starts at the plant's newest tick
         if self.t > 0:
@@ -238,7 +238,7 @@ class Node(Role):
         """The orchestrator, the plant and this node's neighbours."""
         return ["orchestrator/orchestrator", "plant/plant", *(f"node/{j}" for j in self.neighbours)]
 
-    def _meet_peers(self) -> bool:
+    def _meet_peers(self) -> Steps:
         """Say ready once the orchestrator, the plant and every neighbour are seen, until the run starts.
 
         Their subscriptions, declared before their tokens, are then known here, so nothing published
@@ -262,29 +262,30 @@ class Node(Role):
                 raise RunError(f"node {self.name}: no start after {self.rc.give_up_s:g} s"
                                + (f" (never saw {', '.join(missing)})" if missing else "")
                                + "; start every process of the run with the same --run-id and --connect")
-            svc.pump(0.05)
+            yield 0.05
         return False
 
-    def _wait_or_give_up(self, ready, what: str) -> bool:
+    def _wait_or_give_up(self, ready, what: str) -> Steps:
         """wait() for `what` up to the run's give-up time; RunError if it never comes (False if stopped)."""
-        if self.wait(ready, self.rc.give_up_s):
+        if (yield from self.wait_steps(ready, self.rc.give_up_s)):
             return True
         if self.stopped:
             return False
         raise RunError(f"node {self.name}: no {what} for {self.rc.give_up_s:g} s at tick {self.t}; "
                        f"is the plant (or the orchestrator) alive? restart it with its argv from pids.json")
 
-    def _next_observation(self) -> wire.Obs | None:
+    def _next_observation(self) -> Steps:
         """The observation to act on next (following a plant that skipped ahead or went back), or None if stopped."""
         if self.exact:  # tick by tick, never a jump
-            if not self._wait_or_give_up(lambda: self.t in self.obs, f"observation of tick {self.t}"):
+            if not (yield from self._wait_or_give_up(lambda: self.t in self.obs, f"observation of tick {self.t}")):
                 return None
             if self.rc.algorithm == "global" and self.s_prev is not None and self.timeline.learns(self.t - 1) \
-                    and not self._wait_or_give_up(lambda: self.t in self.grw, f"global reward of tick {self.t}"):
+                    and not (yield from self._wait_or_give_up(lambda: self.t in self.grw,
+                                                              f"global reward of tick {self.t}")):
                 return None
             return self.obs.pop(self.t)
-        if not self._wait_or_give_up(lambda t=self.t: any(k >= t or self.replay for k in self.obs),
-                                     f"observation of tick {self.t} or later"):
+        if not (yield from self._wait_or_give_up(lambda t=self.t: any(k >= t or self.replay for k in self.obs),
+                                                 f"observation of tick {self.t} or later")):
             return None
         t = max(self.obs)
         if t != self.t:
@@ -295,8 +296,8 @@ class Node(Role):
             self.t = t
         self.replay = False
         learning = self.s_prev is not None and self.timeline.learns(t - 1)
-        if self.rc.algorithm == "global" and learning and not self._wait_or_give_up(
-                lambda: t in self.grw, f"global reward of tick {t}"):
+        if self.rc.algorithm == "global" and learning and not (yield from self._wait_or_give_up(
+                lambda: t in self.grw, f"global reward of tick {t}")):
             return None
         return self.obs.pop(t)
 
@@ -317,17 +318,17 @@ class Node(Role):
         self.svc.put(keys.nb(self.name), wire.Neighbour(keys.run, t, self.name, value=v_next, reward=o.reward))
         return (s_next if s_reset is None else s_reset), a, v_next
 
-    def ticks(self) -> None:
+    def ticks(self) -> Steps:
         """Follow the plant tick by tick until the final observation or a stop."""
         every = self.rc.checkpoint_every
         while True:
-            o = self._next_observation()
+            o = yield from self._next_observation()
             if o is None:
                 return
             t = o.tick
             s_act, a, v_next = self._act(o)
             if self.s_prev is not None and self.timeline.learns(t - 1) and o.reward is not None:
-                self._learn(t, o.reward, v_next)
+                yield from self._learn(t, o.reward, v_next)
             for inbox in (self.obs, self.nb, self.grw):
                 for k in [k for k in inbox if k <= t]:
                     del inbox[k]
@@ -349,20 +350,30 @@ class Node(Role):
                      partial_ticks=self.partial_ticks, bad=dict(self.svc.bad), **self.usage())
         return 0
 
-    def _weight_rows(self, reported: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
-        """Row i of (WR, WV) over the neighbours that reported (a few sets in a whole run, so kept)."""
+    def _weight_rows(self, reported: tuple[int, ...]):
+        """Row i of WR and of WV over the neighbours that reported, each as (columns, weights (1, 1, K)).
+
+        The columns are all N as in the engine's dense sums, or from SPARSE_WEIGHTS_MIN_DIST
+        distributors on, as there, the nonzero ones ascending. A few sets in a whole run, so kept.
+        """
         rows = self._rows.get(reported)
         if rows is None:
-            rows = self._rows[reported] = weight_rows(self.rc.algorithm, self.i, reported, self.n,
-                                                      self.rc.experiment.learning.f_self_weight)
+            pair = weight_rows(self.rc.algorithm, self.i, reported, self.n, self.rc.experiment.learning.f_self_weight)
+            rows = self._rows[reported] = tuple(self._columns(w) for w in pair)
         return rows
 
-    def _learn(self, t: int, r_own: float, v_own: float) -> None:
+    def _columns(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cols = np.arange(self.n) if self.n < SPARSE_WEIGHTS_MIN_DIST else np.flatnonzero(w)
+        if cols.size == 0:
+            cols = np.array([self.i])
+        return cols, np.ascontiguousarray(w[cols][None, None, :])
+
+    def _learn(self, t: int, r_own: float, v_own: float) -> Steps:
         """Update Q[x_{t-1}, a_{t-1}] once the neighbour terms of tick t are here (or time out)."""
         if self.need_r or self.need_v:
             # Exact recovery never updates with a term missing: a neighbour that is gone is waited for.
-            complete = self.wait(lambda: all(j in self.nb.get(t, {}) for j in self._expected(t)),
-                                 self.rc.give_up_s if self.exact else self.rc.tick_timeout_s)
+            complete = yield from self.wait_steps(lambda: all(j in self.nb.get(t, {}) for j in self._expected(t)),
+                                                  self.rc.give_up_s if self.exact else self.rc.tick_timeout_s)
             if not complete and self.exact and not self.stopped:
                 raise RunError(f"node {self.name}: no value of tick {t} from "
                                f"{', '.join(j for j in self._expected(t) if j not in self.nb.get(t, {}))} "
@@ -373,23 +384,26 @@ class Node(Role):
         linked = self._linked(t - 1)
         got = {j: m for j, m in self.nb.get(t, {}).items() if j in linked}
         # F over the linked neighbours that reported for this tick (all of them in a clean run).
-        wr, wv = self._weight_rows(tuple(sorted(self.grid.node_index(j) for j in got)))
-        r_vec = np.zeros((1, self.n))
-        v_vec = np.zeros((1, self.n))
-        r_vec[0, self.i], v_vec[0, self.i] = r_own, v_own
-        for j, m in got.items():
-            k = self.grid.node_index(j)
-            r_vec[0, k] = m.reward if m.reward is not None else 0.0
-            v_vec[0, k] = m.value
+        by_index = {self.grid.node_index(j): m for j, m in got.items()}
+        (r_cols, wr), (v_cols, wv) = self._weight_rows(tuple(sorted(by_index)))
         if self.rc.algorithm == "global":
             reward_term = np.array([[self.grw.pop(t)]])
         else:
-            reward_term = weighted_sum(wr[None, None, :], r_vec)
-        value_term = weighted_sum(wv[None, None, :], v_vec)
+            r_vec = [[r_own if k == self.i else _reward(by_index.get(k)) for k in r_cols]]
+            reward_term = ql.weighted_sum(wr, np.array(r_vec))
+        v_vec = [[v_own if k == self.i else (0.0 if (m := by_index.get(k)) is None else m.value) for k in v_cols]]
+        value_term = ql.weighted_sum(wv, np.array(v_vec))
         self.agents.learn(t - 1, self.s_prev, self.a_prev, reward_term, value_term)
         self.updates += 1
 
 
-def main(tc: TransportConfig, rc: RunConfig, name: str) -> int:
-    """Run one distributor of a distributed run (`dvf node --id NAME`)."""
-    return serve(lambda svc: Node(svc, rc, name), tc, rc, "node", name, f"node-{name}")
+def _reward(m: wire.Neighbour | None) -> float:
+    """A neighbour's reward term (0 when absent: its weight is 0 then)."""
+    return 0.0 if m is None or m.reward is None else m.reward
+
+
+def main(tc: TransportConfig, rc: RunConfig, names: list[str]) -> int:
+    """Run distributors of a distributed run: one (`dvf node --id D1`) or several in one process (`--id D1,D2`)."""
+    if len(names) == 1:
+        return serve(lambda svc: Node(svc, rc, names[0]), tc, rc, "node", names[0], f"node-{names[0]}")
+    return serve_group(lambda svc, name: Node(svc, rc, name), tc, rc, "node", names, f"node-{names[0]}-{names[-1]}")

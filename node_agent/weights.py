@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+# Distributors from which F is summed over each node's neighbours only, in the engine and in a node
+# (bench/scale.py): the same terms in the same ascending order, so the same sums (a zero may differ in sign).
+SPARSE_WEIGHTS_MIN_DIST = 24
+
 
 def average_row(i: int, live_neighbours, n_nodes: int, self_weight: float = -1.0) -> np.ndarray:
     """(N,) row i of F: 1 / (1 + deg_i) on i and its live distributor neighbours, else 0.

@@ -80,6 +80,7 @@ class Plant(Role):
         self.topology_ticks = set(topology.changes(self.sim.outages))
         lv = self.sim.views
         self.names = self.grid.distributors
+        self.index = {n: i for i, n in enumerate(self.names)}
         self.node_views = [np.flatnonzero(lv.owner == i) for i in range(self.grid.n_dist)]
         self.node_lines = [tuple(self.grid.line_ids[li] for li in lv.line[v]) for v in self.node_views]
         self.view_line_ids = [int(self.grid.line_ids[li]) for li in lv.line]
@@ -122,11 +123,12 @@ class Plant(Role):
 
     def _on_request(self, m: wire.Request, key: str) -> None:
         bad = self.svc.bad
-        if m.sender not in self.names:
+        i = self.index.get(m.sender)
+        if i is None:
             bad["unknown-sender"] += 1
         elif m.tick != self.t:
             bad["stale" if m.tick < self.t else "future"] += 1
-        elif m.lines != self.node_lines[self.names.index(m.sender)]:
+        elif m.lines != self.node_lines[i]:
             bad["wrong-lines"] += 1
         elif m.sender in self.reqs:
             bad["duplicate"] += 1
@@ -263,7 +265,7 @@ class Plant(Role):
             self.tick_expected = set(self.names)
         while not self.stopped:
             granted = self.granted > t
-            if granted and all(n in self.reqs for n in self.tick_expected):
+            if granted and self.tick_expected <= self.reqs.keys():
                 return True
             if self.exact and time.monotonic() > deadline:
                 missing = ", ".join(sorted(n for n in self.names if n not in self.reqs))
@@ -281,7 +283,7 @@ class Plant(Role):
         """Apply tick t's requests, solve, log its cost, reset the episode if it ends, publish tick t + 1."""
         req = np.zeros((1, self.sim.views.owner.size), dtype=np.int64)
         for name, m in self.reqs.items():
-            req[0, self.node_views[self.names.index(name)]] = m.requests
+            req[0, self.node_views[self.index[name]]] = m.requests
         if t in self.topology_ticks:
             mask = topology.in_service(self.grid, self.sim.outages, t)
             self.svc.log(t, "topology", open_lines=[self.grid.line_ids[k] for k in np.flatnonzero(mask == 0)])

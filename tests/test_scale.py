@@ -1,5 +1,5 @@
-"""Large grids distributed: a process per distributor on the 33-bus feeder and on a 64-distributor generated feeder
-gives the engine's cost series bit for bit (clients of one router: `dvf up --topology auto`)."""
+"""Large grids distributed: a process per distributor on the 33-bus feeder, and 64 distributors in node processes of
+16 (`dvf up`'s auto layout), give the engine's cost series bit for bit (clients of one router: `--topology auto`)."""
 
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ from tests.helpers import DVF, ROOT, engine_sha256, read_summary, steps_cfg
 pytestmark = [pytest.mark.slow, pytest.mark.distributed]
 
 
-def _up_equals_engine(grid: str, out, learn: int, evals: int) -> dict:
+def _up_equals_engine(grid: str, out, learn: int, evals: int, *args: str) -> dict:
     p = subprocess.run([*DVF, "up", "--grid", grid, "--learn-steps", str(learn), "--eval-steps", str(evals),
-                        "--start-timeout", "120", "--out", str(out)], cwd=ROOT, capture_output=True, text=True,
-                       timeout=600)
+                        "--start-timeout", "120", "--out", str(out), *args], cwd=ROOT, capture_output=True,
+                       text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-2000:]
     summary = read_summary(out)
     assert summary["runs"][0]["cost_series_sha256"] == engine_sha256(grid, "dvf", steps_cfg(learn, evals))
@@ -26,7 +26,7 @@ def _up_equals_engine(grid: str, out, learn: int, evals: int) -> dict:
 
 @pytest.mark.timeout(700)
 def test_the_33_bus_feeder_distributed_equals_the_engine(tmp_path):
-    s = _up_equals_engine("case33bw", tmp_path / "up", 400, 100)
+    s = _up_equals_engine("case33bw", tmp_path / "up", 400, 100, "--nodes-per-process", "1")
     assert len(s["nodes"]) == 32
 
 
@@ -38,3 +38,5 @@ def test_a_64_distributor_feeder_distributed_equals_the_engine(tmp_path):
     s = _up_equals_engine(str(path), tmp_path / "up", 400, 100)
     assert len(s["nodes"]) == 64
     assert (tmp_path / "up" / "logs" / "router-router.log").exists()  # auto chose the router topology
+    assert sorted(p.name for p in (tmp_path / "up" / "logs").glob("node-*.log")) == [
+        "node-D0-D15.log", "node-D16-D31.log", "node-D32-D47.log", "node-D48-D63.log"]  # and four node processes

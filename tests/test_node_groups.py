@@ -1,0 +1,102 @@
+"""Several distributors in one node process (`dvf node --id D0,D1`, `dvf up --nodes-per-process K`): the same
+wire, the same learning as the engine bit for bit, and a group that is stopped, killed or restarted as one."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+
+from apps.launcher import AUTO_NODES_PER_PROCESS, MESH_MAX_DISTRIBUTORS, node_groups
+from tests.helpers import (
+    DVF,
+    ROOT,
+    Run,
+    alive,
+    engine_run,
+    engine_sha256,
+    last_tick,
+    logged,
+    pid_of,
+    read_pids,
+    read_summary,
+    steps_cfg,
+    wait_until,
+)
+from tests.test_distributed import dvf_up, node_table_sha
+
+pytestmark = pytest.mark.distributed
+
+
+def test_distributors_are_grouped_in_grid_order():
+    names = [f"D{i}" for i in range(7)]
+    assert node_groups(names, 3) == [["D0", "D1", "D2"], ["D3", "D4", "D5"], ["D6"]]
+    assert node_groups(names, 1) == [[n] for n in names]
+    assert node_groups(names, 0) == [[n] for n in names]  # auto: small grids keep a process per distributor
+    many = [f"D{i}" for i in range(MESH_MAX_DISTRIBUTORS + 1)]
+    assert [len(g) for g in node_groups(many, 0)] == [AUTO_NODES_PER_PROCESS, 1]
+
+
+@pytest.mark.timeout(300)
+def test_groups_of_nodes_learn_exactly_what_the_engine_learns(tmp_path):
+    cfg = steps_cfg(1500, 500)
+    p = dvf_up(tmp_path, "--grid", "C", "--algorithm", "dreward", "--learn-steps", "1500", "--eval-steps", "500",
+               "--nodes-per-process", "3")
+    assert p.returncode == 0, p.stderr[-2000:]
+    nodes = [r for r in read_pids(tmp_path) if r["role"] == "node"]
+    assert [r["id"] for r in nodes] == ["D0-D2", "D3-D5", "D6-D7"]
+    summary = read_summary(tmp_path)
+    cost, engine = engine_run("C", "dreward", cfg)
+    assert summary["runs"][0]["cost_series_sha256"] == engine_sha256("C", "dreward", cfg)
+    assert summary["held_ticks"] == 0 and not summary["bad_messages"]
+    for i in range(8):  # every distributor's table, each in its own name
+        assert summary["nodes"][f"D{i}"]["q_sha256"] == node_table_sha(engine, i)
+
+
+ARGS = ("--grid", "B", "--algorithm", "dvf", "--learn-steps", "4000", "--eval-steps", "500",
+        "--checkpoint-every", "250", "--nodes-per-process", "2")
+
+
+@pytest.mark.timeout(400)
+def test_a_killed_group_restarted_gives_the_cost_series_of_a_run_without_fault(tmp_path):
+    with Run(tmp_path, *ARGS, "--recovery", "exact") as run:
+        assert wait_until(lambda: last_tick(tmp_path) > 1200, 120), "the run did not get going"
+        row = pid_of(tmp_path, "D0-D1")
+        os.kill(row["pid"], signal.SIGKILL)  # both distributors at once
+        assert wait_until(lambda: logged(tmp_path, "leave", role="node", id="D0")
+                          and logged(tmp_path, "leave", role="node", id="D1"), 20), "the group's death was not noticed"
+        run.restart(row)
+        assert run.up.wait(timeout=240) == 0
+    assert logged(tmp_path, "rollback")[-1]["tick"] >= 1000
+    assert read_summary(tmp_path)["runs"][0]["cost_series_sha256"] == engine_sha256("B", "dvf", steps_cfg(4000, 500))
+
+
+@pytest.mark.timeout(300)
+def test_sigterm_ends_a_group_with_every_table_saved_and_it_rejoins(tmp_path):
+    with Run(tmp_path, *ARGS) as run:
+        assert wait_until(lambda: last_tick(tmp_path) > 600, 120), "the run did not get going"
+        row = pid_of(tmp_path, "D2-D3")
+        killed_at = time.time()
+        os.kill(row["pid"], signal.SIGTERM)
+        assert wait_until(lambda: not alive(row["pid"]), 20), "the group did not end on SIGTERM"
+        for n in ("D2", "D3"):  # each table saved on the way out
+            assert (tmp_path / "checkpoints" / f"node-{n}.ckpt").stat().st_mtime >= killed_at - 0.01
+        left = last_tick(tmp_path)
+        assert wait_until(lambda: last_tick(tmp_path) > left + 200, 60), "the others did not go on without it"
+        run.restart(row)
+        for n in ("D2", "D3"):  # each comes back with its own table
+            assert wait_until(lambda n=n: logged(tmp_path, "restore", who=f"node/{n}"), 60), f"{n} did not restore"
+        assert run.up.wait(timeout=240) == 0
+    nodes = read_summary(tmp_path)["nodes"]
+    assert set(nodes) == {"D0", "D1", "D2", "D3"}
+
+
+@pytest.mark.parametrize(("ids", "says"), [("D1,D1", "give distinct distributor ids"), ("D1,D9", "no distributor 'D9'"),
+                                           ("D1,", "give distinct distributor ids")])
+def test_a_bad_group_is_one_clear_line(ids, says):
+    p = subprocess.run([*DVF, "node", "--id", ids, "--grid", "B"], capture_output=True, text=True, timeout=30, cwd=ROOT)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and says in lines[0], p.stderr
