@@ -1,12 +1,14 @@
 """How the engine and a distributed run grow with the grid, on generated radial feeders (`dvf gen --family tree`).
 
 Usage: python bench/scale.py [--engine 4,16,64,256] [--batch 40] [--engine-ticks 300]
-                             [--distributed 16,32] [--topology both] [--ticks 1500] [--out runs/scale]
+                             [--distributed 16,32,64,128] [--topology auto] [--layouts 1,0] [--ticks 1500]
+                             [--out runs/scale]
 
 Engine: run-ticks/s of a batch of runs, its cost per run-tick and per line, and the peak memory of
 the process (each size in its own process). Distributed: `dvf up` of the same grids, from launch to
 the first tick, ticks/s, tick p50/p99, the resident memory of each process mid-run, and messages
-published per tick; with --topology both, a peer mesh and clients of a router, back to back.
+published per tick; with --topology both, a peer mesh and clients of a router, back to back; each
+--layouts entry is a `--nodes-per-process` (1: a process per distributor; 0: dvf up's auto groups).
 Prints a table and writes scale.png (both against the number of distributors).
 """
 
@@ -65,15 +67,18 @@ def rss_mib(pid: int) -> float | None:
     return None
 
 
-def distributed_point(grid: Path, topology: str, ticks: int, out: Path) -> dict:
+def distributed_point(grid: Path, topology: str, per_process: int, ticks: int, out: Path) -> dict:
     """One `dvf up`: launch to first tick, ticks/s, tick percentiles, per-process RSS mid-run."""
+    from apps.launcher import node_groups
     from plant.grid import load_grid
 
     g = load_grid(grid)
-    run = out / f"up-{g.n_dist}-{topology}"
+    groups = node_groups(list(g.distributors), per_process)
+    run = out / f"up-{g.n_dist}-{topology}-{per_process}"
     t0 = time.time()
     p = subprocess.Popen([sys.executable, "-m", "apps.cli", "up", "--grid", str(grid), "--learn-steps", str(ticks),
-                          "--eval-steps", "0", "--topology", topology, "--start-timeout", "120", "--out", str(run)],
+                          "--eval-steps", "0", "--topology", topology, "--nodes-per-process", str(per_process),
+                          "--start-timeout", "180", "--out", str(run)],
                          cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     first, rss = None, []
     deadline = time.monotonic() + 900
@@ -97,7 +102,9 @@ def distributed_point(grid: Path, topology: str, ticks: int, out: Path) -> dict:
     summary = json.loads((run / "summary.json").read_text())
     nodes = [m for role, m in rss if role == "node" and m is not None]
     degree_sum = sum(len(x) for x in g.neighbours)
-    return {"n": g.n_dist, "topology": topology, "startup_s": first, "ticks_per_s": summary["ticks_per_second"],
+    return {"n": g.n_dist, "topology": topology, "layout": f"{max(len(x) for x in groups)} per process",
+            "node_processes": len(groups), "mib_per_distributor": sum(nodes) / g.n_dist if nodes else None,
+            "startup_s": first, "ticks_per_s": summary["ticks_per_second"],
             "p50_us": summary["tick_us"]["p50"], "p99_us": summary["tick_us"]["p99"],
             "node_rss_mib_max": max(nodes) if nodes else None, "node_rss_mib_median": float(np.median(nodes))
             if nodes else None, "plant_rss_mib": next((m for role, m in rss if role == "plant"), None),
@@ -120,10 +127,11 @@ def plot(engine: list[dict], dist: list[dict], path: Path) -> None:
         ax[0].loglog(n, [engine[0]["us_per_run_tick"] * k / n[0] for k in n], "--", color="grey", label="linear")
         ax[0].set(xlabel="distributors", ylabel="us per run-tick", title="in-process engine")
         ax[0].legend()
-    for topo in sorted({d["topology"] for d in dist}):
-        pts = [d for d in dist if d["topology"] == topo]
-        ax[1].plot([d["n"] for d in pts], [d["ticks_per_s"] for d in pts], "o-", label=topo)
-    ax[1].set(xlabel="distributors", ylabel="ticks/s", title="dvf up (one process per distributor)")
+    for label in sorted({(d["topology"], d["layout"] == "1 per process") for d in dist}):
+        pts = [d for d in dist if (d["topology"], d["layout"] == "1 per process") == label]
+        ax[1].plot([d["n"] for d in pts], [d["ticks_per_s"] for d in pts], "o-",
+                   label=f"{label[0]}, {'a process per distributor' if label[1] else 'node groups (auto)'}")
+    ax[1].set(xlabel="distributors", ylabel="ticks/s", title="dvf up")
     if dist:
         ax[1].legend()
     fig.tight_layout()
@@ -135,8 +143,9 @@ def main() -> int:
     ap.add_argument("--engine", default="4,16,64,256", help="engine grid sizes (distributors), '' for none")
     ap.add_argument("--batch", type=int, default=40)
     ap.add_argument("--engine-ticks", dest="engine_ticks", type=int, default=300)
-    ap.add_argument("--distributed", default="16,32", help="dvf up grid sizes, '' for none")
-    ap.add_argument("--topology", default="both", choices=("both", "mesh", "router", "auto"))
+    ap.add_argument("--distributed", default="16,32,64,128", help="dvf up grid sizes, '' for none")
+    ap.add_argument("--topology", default="auto", choices=("both", "mesh", "router", "auto"))
+    ap.add_argument("--layouts", default="1,0", help="dvf up --nodes-per-process values to run (0: auto)")
     ap.add_argument("--ticks", type=int, default=1500, help="ticks of each dvf up")
     ap.add_argument("--out", default="runs/scale")
     ap.add_argument("--_engine-point", dest="engine_point", help=argparse.SUPPRESS)
@@ -163,15 +172,25 @@ def main() -> int:
               f"{e['us_per_run_tick_line']:.3f} us per run-tick and line, peak {e['peak_mib']:,.0f} MiB", flush=True)
     dist = []
     topologies = ("mesh", "router") if args.topology == "both" else (args.topology,)
+    from apps.launcher import node_groups
+
+    layouts = [int(x) for x in args.layouts.split(",") if x]
     for n in [int(x) for x in args.distributed.split(",") if x]:
         for topo in topologies:
-            d = distributed_point(grid_file(out, n), topo, args.ticks, out)
-            dist.append(d)
-            print(f"dvf up  {d['n']:>4} distributors, {topo:>6}: first tick {d['startup_s']:.1f} s after launch, "
-                  f"{d['ticks_per_s']} ticks/s, tick p50 {d['p50_us']:.0f} us p99 {d['p99_us']:.0f} us, node RSS "
-                  f"median {d['node_rss_mib_median']:.0f} max {d['node_rss_mib_max']:.0f} MiB, plant "
-                  f"{d['plant_rss_mib']:.0f} MiB, {d['messages_per_tick']} messages ({d['deliveries_per_tick']} "
-                  f"deliveries) per tick", flush=True)
+            seen = set()
+            for per_process in layouts:
+                sizes_here = tuple(len(x) for x in node_groups([f"D{i}" for i in range(n)], per_process))
+                if sizes_here in seen:  # auto is one per process on small grids: run it once
+                    continue
+                seen.add(sizes_here)
+                d = distributed_point(grid_file(out, n), topo, per_process, args.ticks, out)
+                dist.append(d)
+                print(f"dvf up  {d['n']:>4} distributors, {topo:>6}, {d['node_processes']:>3} node processes "
+                      f"({d['layout']}): first tick {d['startup_s']:.1f} s after launch, {d['ticks_per_s']} ticks/s, "
+                      f"tick p50 {d['p50_us']:.0f} us p99 {d['p99_us']:.0f} us, node process RSS median "
+                      f"{d['node_rss_mib_median']:.0f} max {d['node_rss_mib_max']:.0f} MiB "
+                      f"({d['mib_per_distributor']:.0f} MiB per distributor), plant {d['plant_rss_mib']:.0f} MiB, "
+                      f"{d['messages_per_tick']} messages ({d['deliveries_per_tick']} deliveries) per tick", flush=True)
     (out / "scale.json").write_text(json.dumps({"engine": engine, "distributed": dist}, indent=1))
     plot(engine, dist, out / "scale.png")
     print(f"wrote {out / 'scale.json'} and {out / 'scale.png'}")

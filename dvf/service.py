@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import heapq
 import os
 import queue
@@ -23,7 +24,7 @@ from dvf.config import RunConfig
 from dvf.errors import RunError
 from dvf.health import Heartbeat
 from dvf.membership import Change, Membership
-from dvf.signals import Stop, install_signal_handlers
+from dvf.signals import Stop, defers_signals, install_signal_handlers
 from dvf.transport import TransportConfig, has_links, open_session
 
 HELLO_EVERY_S = 0.5  # s between repeated hello / ready logs while a process waits to start
@@ -49,6 +50,18 @@ class Item(NamedTuple):
     payload: bytes
     delete: bool
     owner: int = 0
+
+
+@defers_signals
+def _on_sample(q: queue.SimpleQueue[Item], tag: str, owner: int, s: zenoh.Sample) -> None:
+    """A subscription's zenoh callback: enqueue the sample's bytes (no decoding or numpy in zenoh's threads)."""
+    q.put(Item(tag, str(s.key_expr), s.payload.to_bytes(), False, owner))
+
+
+@defers_signals
+def _on_token(q: queue.SimpleQueue[Item], tag: str, owner: int, s: zenoh.Sample) -> None:
+    """A liveliness subscription's zenoh callback: enqueue a join, or a leave as a delete."""
+    q.put(Item(tag, str(s.key_expr), b"", s.kind == zenoh.SampleKind.DELETE, owner))
 
 
 class Service:
@@ -109,22 +122,14 @@ class Service:
     # ---- receiving ---------------------------------------------------------------------------
     def subscribe(self, key: str, tag: str) -> None:
         """Deliver samples on `key` to the inbox under `tag`."""
-        q, owner = self._q, self.owner
-
-        def cb(s: zenoh.Sample) -> None:
-            q.put(Item(tag, str(s.key_expr), s.payload.to_bytes(), False, owner))
-
+        cb = functools.partial(_on_sample, self._q, tag, self.owner)
         # indirect=False: run on zenoh's own thread (no extra Python thread and wake-up per sample);
         # safe because the callback only enqueues.
         self._entities.append(self.session.declare_subscriber(key, zenoh.handlers.Callback(cb, indirect=False)))
 
     def watch_liveliness(self, key: str, tag: str = "alive") -> None:
         """Deliver liveliness joins (and leaves, as deletes) under `key`, present ones first."""
-        q, owner = self._q, self.owner
-
-        def cb(s: zenoh.Sample) -> None:
-            q.put(Item(tag, str(s.key_expr), b"", s.kind == zenoh.SampleKind.DELETE, owner))
-
+        cb = functools.partial(_on_token, self._q, tag, self.owner)
         self._entities.append(self.session.liveliness().declare_subscriber(
             key, zenoh.handlers.Callback(cb, indirect=False), history=True))
 

@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
+import os
 import signal
+import threading
+from types import CodeType
+
+# Code of the functions a signal must not interrupt (defers_signals): zenoh runs them, and an exception
+# raised in them ends in zenoh's "callback error" line, lost.
+_DEFERRING: set[CodeType] = set()
+RESEND_S = 0.005  # s after which a deferred signal is sent again
 
 
 class Stop(BaseException):
@@ -19,10 +27,27 @@ def install_signal_handlers() -> None:
     """
     raised = []
 
-    def handler(signum, frame):  # noqa: ARG001
-        if not raised:
-            raised.append(signum)
-            raise Stop(signal.Signals(signum).name)
+    def handler(signum, frame):
+        if raised:
+            return
+        f = frame
+        while f is not None:
+            if f.f_code in _DEFERRING:  # in a zenoh callback: the same signal again once it has returned
+                threading.Timer(RESEND_S, os.kill, (os.getpid(), signum)).start()
+                return
+            f = f.f_back
+        raised.append(signum)
+        raise Stop(signal.Signals(signum).name)
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
+
+
+def defers_signals(fn):
+    """Mark fn as one that SIGTERM or SIGINT never interrupts: Stop comes once it has returned.
+
+    For zenoh callbacks: a put to a key that a subscriber of the same session matches runs that
+    subscriber's callback in the putting thread, which may be the main thread (a node group).
+    """
+    _DEFERRING.add(fn.__code__)
+    return fn

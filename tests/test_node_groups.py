@@ -6,11 +6,15 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import threading
 import time
 
 import pytest
 
 from apps.launcher import AUTO_NODES_PER_PROCESS, MESH_MAX_DISTRIBUTORS, node_groups
+from dvf.service import Service
+from dvf.signals import Stop, install_signal_handlers
+from dvf.transport import TransportConfig, free_tcp_endpoint
 from tests.helpers import (
     DVF,
     ROOT,
@@ -76,7 +80,9 @@ def test_a_killed_group_restarted_gives_the_cost_series_of_a_run_without_fault(t
 
 @pytest.mark.timeout(300)
 def test_sigterm_ends_a_group_with_every_table_saved_and_it_rejoins(tmp_path):
-    with Run(tmp_path, *ARGS) as run:
+    args = list(ARGS)
+    args[args.index("--learn-steps") + 1] = "12000"  # long enough to see the group leave, come back and restore
+    with Run(tmp_path, *args) as run:
         assert wait_until(lambda: last_tick(tmp_path) > 600, 120), "the run did not get going"
         row = pid_of(tmp_path, "D2-D3")
         killed_at = time.time()
@@ -92,6 +98,31 @@ def test_sigterm_ends_a_group_with_every_table_saved_and_it_rejoins(tmp_path):
         assert run.up.wait(timeout=240) == 0
     nodes = read_summary(tmp_path)["nodes"]
     assert set(nodes) == {"D0", "D1", "D2", "D3"}
+
+
+@pytest.mark.timeout(60)
+def test_a_signal_during_a_local_delivery_is_not_lost():
+    # A put that a subscriber of the same session matches runs its callback in the putting thread (the
+    # main thread of a group): a Stop raised there must still reach the inbox's reader.
+    ep = free_tcp_endpoint()
+    old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    install_signal_handlers()
+    try:
+        with Service(TransportConfig(listen=(ep,)), "sig", "node", "D0") as svc:
+            svc.subscribe("dvf/sig/x", "x")
+            pub = svc.publisher("dvf/sig/x")
+            timer = threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGTERM))
+            timer.start()
+            deadline = time.monotonic() + 20
+            with pytest.raises(Stop):
+                while time.monotonic() < deadline:
+                    pub.put(b"x")
+                    while svc.get(0.0) is not None:
+                        pass
+            timer.cancel()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 @pytest.mark.parametrize(("ids", "says"), [("D1,D1", "give distinct distributor ids"), ("D1,D9", "no distributor 'D9'"),
