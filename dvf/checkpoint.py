@@ -202,7 +202,17 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
-def save(path: Path, arrays: dict[str, np.ndarray], meta: dict, *, force: bool = False) -> None:
+def file_id(path: Path) -> tuple[int, int, int, int] | None:
+    """(device, inode, size, mtime ns) of a file, None if there is none: what tells a file we wrote from any other."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
+
+
+def save(path: Path, arrays: dict[str, np.ndarray], meta: dict, *, force: bool = False,
+         ours: tuple[int, int, int, int] | None = None) -> tuple[int, int, int, int] | None:
     """Atomically write `arrays` and `meta` to `path`: either the old file or the complete new one survives a crash.
 
     The bytes go to a temporary file in the same directory, which is flushed, fsync'ed and renamed over `path`
@@ -211,10 +221,14 @@ def save(path: Path, arrays: dict[str, np.ndarray], meta: dict, *, force: bool =
     so a damaged checkpoint is never overwritten silently; pass ``force=True`` to overwrite it anyway. A valid
     existing checkpoint is replaced whatever its meta: checking that it belongs to this run is `guard`'s job at
     start-up. Any failure (including OSError) raises CheckpointError and removes the temporary file.
+
+    `ours` is what save returned last time (file_id of the file it wrote): an existing file with that
+    identity is the one we wrote, unchanged since, and is not read again (a large table's save would
+    otherwise read as much as it writes). Returns the file_id of the new file.
     """
     path = Path(path)
     header, data = _encode_header(path, arrays, meta)
-    if not force and (path.exists() or path.is_symlink()):
+    if not force and (ours is None or file_id(path) != ours) and (path.exists() or path.is_symlink()):
         try:
             _read(path, None, None)
         except CheckpointError as e:
@@ -237,6 +251,7 @@ def save(path: Path, arrays: dict[str, np.ndarray], meta: dict, *, force: bool =
         os.replace(tmp, path)
         tmp = None
         _fsync_dir(path.parent)
+        return file_id(path)
     except OSError as e:
         raise _error(path, f"cannot write ({e.strerror or e})",
                      "check that the directory exists, is writable and has free space") from e
@@ -261,6 +276,7 @@ class RoleCheckpoint:
     def __init__(self, directory: str | None, name: str, role: str, ident: str, digest: str) -> None:
         self.path = Path(directory) / f"{name}.ckpt" if directory else None
         self.meta = {"role": role, "id": ident, "digest": digest}
+        self._ours: tuple[int, int, int, int] | None = None  # file_id of the checkpoint this process last wrote
 
     @property
     def enabled(self) -> bool:
@@ -275,7 +291,7 @@ class RoleCheckpoint:
         """Write `arrays` with this role's meta plus `meta`, atomically."""
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            save(self.path, arrays, {**self.meta, **meta})
+            self._ours = save(self.path, arrays, {**self.meta, **meta}, ours=self._ours)
 
     # ---- snapshots of exact recovery: one file per tick boundary, the newest SNAPSHOTS_KEPT kept ---------------
     def _snapshot_path(self, tick: int) -> Path:

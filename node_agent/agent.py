@@ -48,10 +48,12 @@ class TabularAgents:
     rows written so far. Both give the same actions, values and updates, bit for bit.
     """
 
-    def __init__(self, n_states, n_actions, node_ids, trials, timeline: Timeline) -> None:
+    def __init__(self, n_states, n_actions, node_ids, trials, timeline: Timeline, compiled: bool | None = None) -> None:
         entries = [int(s) * int(a) for s, a in zip(n_states, n_actions, strict=True)]
         self.layout = ql.table_layout(n_states, n_actions)
         self.trials = np.asarray(trials, dtype=np.int64)
+        self.compiled = compiled_for(self.trials.size, compiled)  # the kernels' form (same bits either way)
+        self._force = compiled  # the sparse store's probes go by their own batch unless forced
         self.node_ids = np.asarray(node_ids, dtype=np.int64)
         self.sparse: ql.SparseRows | None = None
         self.q: np.ndarray | None = None
@@ -61,7 +63,7 @@ class TabularAgents:
             if lr.q_first_update != "average":
                 raise DvfError(f"learning.q_first_update = {lr.q_first_update!r} needs dense tables, and these "
                                f"({max(entries):,} entries per node) are sparse; use it on smaller grids")
-            self.sparse = ql.SparseRows(self.layout.a_max, fill=lr.q_init)
+            self.sparse = ql.SparseRows(self.layout.a_max, fill=lr.q_init, compiled=self._force)
         else:
             check_table_memory(sum(entries), self.trials.size)
             self.q = ql.new_tables(self.layout, self.trials.size, lr.q_init)
@@ -79,7 +81,7 @@ class TabularAgents:
         k = tick - self._u_t0
         if self._u_t0 < 0 or not 0 <= k < len(self._u):
             self._u_t0, k = tick, 0
-            self._u = rng.uniform_ticks(self._keys, tick, DRAW_BLOCK, compiled_for(self.trials.size))
+            self._u = rng.uniform_ticks(self._keys, tick, DRAW_BLOCK, self.compiled)
         return self._u[k]
 
     def act(self, tick: int, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -89,8 +91,8 @@ class TabularAgents:
         if self.timeline.learning.tie_break == "first":
             u = (u[0], u[1], np.zeros_like(u[2]))  # always the first tied action
         if self.sparse is not None:
-            return ql.sparse_act(self.sparse, self.layout, s, eps, u[0], u[1], u[2])
-        return ql.act(self.q, self.layout, s, eps, u[0], u[1], u[2])
+            return ql.sparse_act(self.sparse, self.layout, s, eps, u[0], u[1], u[2], self.compiled)
+        return ql.act(self.q, self.layout, s, eps, u[0], u[1], u[2], self.compiled)
 
     def explores(self, tick: int) -> np.ndarray:
         """(B, N) whether each node's action at `tick` is a random one (epsilon-greedy's draw), not greedy."""
@@ -99,8 +101,8 @@ class TabularAgents:
     def values(self, s: np.ndarray) -> np.ndarray:
         """(B, N) V(s) = max_a Q[s, a]."""
         if self.sparse is not None:
-            return ql.sparse_state_values(self.sparse, self.layout, s)
-        return ql.state_values(self.q, self.layout, s)
+            return ql.sparse_state_values(self.sparse, self.layout, s, self.compiled)
+        return ql.state_values(self.q, self.layout, s, self.compiled)
 
     # ---- the tables as a whole (checkpoints, digests) ----------------------------------------------------------
     def table_arrays(self) -> dict[str, np.ndarray]:
@@ -125,7 +127,7 @@ class TabularAgents:
             if self.updated is not None:
                 self.updated[...] = False
         else:
-            self.sparse = ql.SparseRows(self.layout.a_max, fill=self.timeline.learning.q_init)
+            self.sparse = ql.SparseRows(self.layout.a_max, fill=self.timeline.learning.q_init, compiled=self._force)
 
     def table_shapes(self) -> dict[str, tuple[int, ...]]:
         """Shapes a saved dense table must have (a sparse one has no fixed shape)."""
@@ -134,7 +136,10 @@ class TabularAgents:
     def table_sha256(self) -> str:
         """Digest of the tables: of the dense bytes, or of the written rows in key order (sparse)."""
         if self.sparse is None:
-            return hashlib.sha256(b"".join(x.tobytes() for x in self.table_arrays().values())).hexdigest()
+            h = hashlib.sha256()
+            for x in self.table_arrays().values():
+                h.update(np.ascontiguousarray(x))  # the C-order bytes, without a copy of a big table
+            return h.hexdigest()
         a = self.sparse.arrays()
         return hashlib.sha256(a["keys"].tobytes() + a["rows"][a["ids"]].tobytes()).hexdigest()
 
@@ -159,10 +164,11 @@ class TabularAgents:
         if not self.timeline.learns(tick):
             return
         if self.sparse is not None:
-            self.learn(tick, s, a, ql.weighted_sum_sparse(*w_r, r), ql.weighted_sum_sparse(*w_v, v))
+            self.learn(tick, s, a, ql.weighted_sum_sparse(*w_r, r, self.compiled),
+                       ql.weighted_sum_sparse(*w_v, v, self.compiled))
             return
         ql.learn(self.q, self.layout, s, a, w_r, r, w_v, v, self.timeline.learning.gamma, self.timeline.alpha(tick),
-                 self.timeline.bootstraps(tick), self.updated)
+                 self.timeline.bootstraps(tick), self.updated, self.compiled)
 
     def learn(self, tick: int, s: np.ndarray, a: np.ndarray, reward_term: np.ndarray,
               value_term: np.ndarray) -> None:
@@ -175,4 +181,4 @@ class TabularAgents:
         if self.sparse is not None:
             ql.sparse_update(self.sparse, self.layout, s, a, target, self.timeline.alpha(tick))
         else:
-            ql.update(self.q, self.layout, s, a, target, self.timeline.alpha(tick), self.updated)
+            ql.update(self.q, self.layout, s, a, target, self.timeline.alpha(tick), self.updated, self.compiled)

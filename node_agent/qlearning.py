@@ -91,7 +91,7 @@ _NO_ROWS = np.zeros((0, 0), dtype=np.int64)
 
 
 def act(q: np.ndarray, layout: TableLayout, s: np.ndarray, epsilon: float, u_explore: np.ndarray,
-        u_action: np.ndarray, u_tie: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        u_action: np.ndarray, u_tie: np.ndarray, compiled: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Epsilon-greedy joint actions (B, N) for states s (B, N), and V(s) (B, N) from the same rows.
 
     A node explores when ``u_explore < epsilon`` and then takes action ``floor(u_action * A_i)``;
@@ -99,13 +99,13 @@ def act(q: np.ndarray, layout: TableLayout, s: np.ndarray, epsilon: float, u_exp
     """
     s = np.ascontiguousarray(s, dtype=np.int64)
     return _act(q, _NO_ROWS, s, layout.offset, layout.n_actions, np.float32(0.0), float(epsilon), u_explore,
-                u_action, u_tie, compiled=compiled_for(s.shape[0]))
+                u_action, u_tie, compiled=compiled_for(s.shape[0], compiled))
 
 
-def state_values(q: np.ndarray, layout: TableLayout, s: np.ndarray) -> np.ndarray:
+def state_values(q: np.ndarray, layout: TableLayout, s: np.ndarray, compiled: bool | None = None) -> np.ndarray:
     """(B, N) V_i(s_i) = max_a Q_i[s_i, a] (float32)."""
     zeros = np.zeros(np.shape(s))
-    return act(q, layout, s, 0.0, zeros, zeros, zeros)[1]
+    return act(q, layout, s, 0.0, zeros, zeros, zeros, compiled)[1]
 
 
 @kernel
@@ -126,14 +126,14 @@ def _weighted(idx, w, x):
 DENSE = np.zeros((0, 0), dtype=np.int64)  # the column index of dense weights: none
 
 
-def weighted_sum(w: np.ndarray, x: np.ndarray) -> np.ndarray:
+def weighted_sum(w: np.ndarray, x: np.ndarray, compiled: bool | None = None) -> np.ndarray:
     """(B, N) sum_j w[b, i, j] * x[b, j] in float64, accumulated strictly in ascending j.
 
     The sum is sequential, so a node that sums only its own row (zeros elsewhere) is bit-identical
     to the batched engine.
     """
     x = np.ascontiguousarray(x, dtype=np.float64)
-    return _weighted(DENSE, np.ascontiguousarray(w, dtype=np.float64), x, compiled=compiled_for(x.shape[0]))
+    return _weighted(DENSE, np.ascontiguousarray(w, dtype=np.float64), x, compiled=compiled_for(x.shape[0], compiled))
 
 
 def sparse_weights(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -154,14 +154,14 @@ def sparse_weights(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return idx, w_k
 
 
-def weighted_sum_sparse(idx: np.ndarray, w_k: np.ndarray, x: np.ndarray) -> np.ndarray:
+def weighted_sum_sparse(idx: np.ndarray, w_k: np.ndarray, x: np.ndarray, compiled: bool | None = None) -> np.ndarray:
     """weighted_sum over the nonzero weights only (sparse_weights), at O(B N K) instead of O(B N^2).
 
     The same terms in the same ascending order, so the same sums (a zero may differ in sign). With
     idx = DENSE, w_k is a dense (B, N, N) and this is weighted_sum.
     """
     x = np.ascontiguousarray(x, dtype=np.float64)
-    return _weighted(idx, np.ascontiguousarray(w_k), x, compiled=compiled_for(x.shape[0]))
+    return _weighted(idx, np.ascontiguousarray(w_k), x, compiled=compiled_for(x.shape[0], compiled))
 
 
 def td_target(reward_term: np.ndarray, value_term: np.ndarray, gamma: float) -> np.ndarray:
@@ -193,7 +193,7 @@ def _learn(q, s, a, offset, n_actions, idx_r, w_r, r, idx_v, w_v, v, gamma, alph
 
 def learn(q: np.ndarray, layout: TableLayout, s: np.ndarray, a: np.ndarray, w_r: tuple[np.ndarray, np.ndarray],
           r: np.ndarray, w_v: tuple[np.ndarray, np.ndarray], v: np.ndarray, gamma: float, alpha: float,
-          bootstrap: bool, updated: np.ndarray | None = None) -> None:
+          bootstrap: bool, updated: np.ndarray | None = None, compiled: bool | None = None) -> None:
     """update() toward td_target of the weighted sums of rewards r and values v (B, N), in one call.
 
     w_r and w_v are (DENSE, (B, N, N)) or sparse_weights(); without `bootstrap` the value term is 0.
@@ -202,14 +202,14 @@ def learn(q: np.ndarray, layout: TableLayout, s: np.ndarray, a: np.ndarray, w_r:
     _learn(q, s, np.ascontiguousarray(a, dtype=np.int64), layout.offset, layout.n_actions, w_r[0], w_r[1],
            np.ascontiguousarray(r, dtype=np.float64), w_v[0], w_v[1], np.ascontiguousarray(v, dtype=np.float64),
            float(gamma), float(alpha), bool(bootstrap), _NO_UPDATED if updated is None else updated,
-           compiled=compiled_for(s.shape[0]))
+           compiled=compiled_for(s.shape[0], compiled))
 
 
 _NO_UPDATED = np.zeros((0, 0), dtype=np.bool_)
 
 
 def update(q: np.ndarray, layout: TableLayout, s: np.ndarray, a: np.ndarray, target: np.ndarray,
-           alpha: float, updated: np.ndarray | None = None) -> None:
+           alpha: float, updated: np.ndarray | None = None, compiled: bool | None = None) -> None:
     """In place: Q[s, a] <- (1 - alpha) Q[s, a] + alpha * target, for every run and node.
 
     ``updated`` (bool, q's shape): entries updated before; where False, Q[s, a] <- target instead
@@ -218,7 +218,7 @@ def update(q: np.ndarray, layout: TableLayout, s: np.ndarray, a: np.ndarray, tar
     s = np.ascontiguousarray(s, dtype=np.int64)
     _update(q, s, np.ascontiguousarray(a, dtype=np.int64), layout.offset, layout.n_actions,
             np.ascontiguousarray(target, dtype=np.float64), float(alpha), _NO_UPDATED if updated is None else updated,
-            compiled=compiled_for(s.shape[0]))
+            compiled=compiled_for(s.shape[0], compiled))
 
 
 # ---- sparse tables: a row per (run, node, state) written so far ------------------------------------------------
@@ -257,8 +257,9 @@ class SparseRows:
 
     _MUL = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing
 
-    def __init__(self, a_max: int, capacity: int = 1 << 12, fill: float = 0.0) -> None:
+    def __init__(self, a_max: int, capacity: int = 1 << 12, fill: float = 0.0, compiled: bool | None = None) -> None:
         self.a_max = a_max
+        self.compiled = compiled  # the probes' kernels compiled or not (None: by the batch, compiled_for)
         self.fill = np.float32(fill)  # what an entry never written reads as (learning.q_init)
         self._alloc_slots(capacity)
         self._set_rows(np.zeros((0, a_max), dtype=np.float32))
@@ -309,7 +310,7 @@ class SparseRows:
         """Row of each key (any shape), -1 where none was written."""
         flat = np.ascontiguousarray(keys, dtype=np.int64).reshape(-1)
         ids = _find(self.slot_key, self.slot_row, (1 << self.bits) - 1, flat, self._home(flat),
-                    compiled=compiled_for(flat.size))
+                    compiled=compiled_for(flat.size, self.compiled))
         return ids.reshape(keys.shape)
 
     def read(self, keys: np.ndarray) -> np.ndarray:
@@ -324,7 +325,7 @@ class SparseRows:
         """Put new (absent, distinct) keys with their rows into the hash."""
         keys = np.ascontiguousarray(keys, dtype=np.int64)
         _insert(self.slot_key, self.slot_row, (1 << self.bits) - 1, keys, self._home(keys),
-                np.ascontiguousarray(ids, dtype=np.int64), compiled=compiled_for(keys.size))
+                np.ascontiguousarray(ids, dtype=np.int64), compiled=compiled_for(keys.size, self.compiled))
 
     def write(self, keys: np.ndarray, col: np.ndarray, values: np.ndarray, ids: np.ndarray | None = None) -> None:
         """rows[key][col] = value for each key (distinct within a call), allocating rows for new keys.
@@ -372,18 +373,19 @@ def row_keys(layout: TableLayout, s: np.ndarray) -> np.ndarray:
 
 
 def sparse_act(store: SparseRows, layout: TableLayout, s: np.ndarray, epsilon: float, u_explore: np.ndarray,
-               u_action: np.ndarray, u_tie: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+               u_action: np.ndarray, u_tie: np.ndarray, compiled: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
     """act() on sparse rows: the same choices and values as the dense table would give."""
     s = np.ascontiguousarray(s, dtype=np.int64)
     ids = store.find(row_keys(layout, s))
     return _act(store.rows, ids, s, layout.offset, layout.n_actions, store.fill, float(epsilon), u_explore,
-                u_action, u_tie, compiled=compiled_for(s.shape[0]))
+                u_action, u_tie, compiled=compiled_for(s.shape[0], compiled))
 
 
-def sparse_state_values(store: SparseRows, layout: TableLayout, s: np.ndarray) -> np.ndarray:
+def sparse_state_values(store: SparseRows, layout: TableLayout, s: np.ndarray,
+                        compiled: bool | None = None) -> np.ndarray:
     """(B, N) V(s) from sparse rows."""
     zeros = np.zeros(np.shape(s))
-    return sparse_act(store, layout, s, 0.0, zeros, zeros, zeros)[1]
+    return sparse_act(store, layout, s, 0.0, zeros, zeros, zeros, compiled)[1]
 
 
 def sparse_update(store: SparseRows, layout: TableLayout, s: np.ndarray, a: np.ndarray, target: np.ndarray,

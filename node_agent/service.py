@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -33,8 +34,9 @@ class Node(Role):
 
     ROLE = "node"
 
-    def __init__(self, svc: Service, rc: RunConfig, name: str) -> None:
+    def __init__(self, svc: Service, rc: RunConfig, name: str, compiled: bool = False) -> None:
         super().__init__(svc, rc, name, f"node-{name}")
+        self.compiled = compiled  # its kernels compiled (a group, which loads numba once for all) or interpreted
         self.name = name
         g = self.grid = load_grid(rc.grid_file)
         i = self.i = g.node_index(name)
@@ -43,7 +45,7 @@ class Node(Role):
         self.neighbours = tuple(g.distributors[j] for j in g.neighbours[i])
         self.views = spaces.view_index(g).select(np.array([i]))
         self.lines = tuple(int(g.line_ids[li]) for li in self.views.line)
-        self.agents = TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], [rc.trial], self.timeline)
+        self.agents = TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], [rc.trial], self.timeline, compiled)
         self.need_r, self.need_v = needs_neighbours(rc.algorithm)
         self.n_states = int(g.n_states[i])
         self.outages = topology.for_grid(g, rc.experiment.outages)
@@ -308,7 +310,7 @@ class Node(Role):
         s_reset = None if o.act_state is None else np.array([[o.act_state]])
         a, v = act_and_value(self.agents, t, s_next, s_reset, o.final)
         if a is not None:
-            req = spaces.requests(self.views, a)[0]
+            req = spaces.requests(self.views, a, self.compiled)[0]
             self.svc.put(keys.req(self.name), wire.Request(keys.run, t, self.name, lines=self.lines,
                                                            requests=tuple(int(x) for x in req)))
         v_next = float(v[0, 0])
@@ -390,9 +392,9 @@ class Node(Role):
             reward_term = np.array([[self.grw.pop(t)]])
         else:
             r_vec = [[r_own if k == self.i else _reward(by_index.get(k)) for k in r_cols]]
-            reward_term = ql.weighted_sum(wr, np.array(r_vec))
+            reward_term = ql.weighted_sum(wr, np.array(r_vec), self.compiled)
         v_vec = [[v_own if k == self.i else (0.0 if (m := by_index.get(k)) is None else m.value) for k in v_cols]]
-        value_term = ql.weighted_sum(wv, np.array(v_vec))
+        value_term = ql.weighted_sum(wv, np.array(v_vec), self.compiled)
         self.agents.learn(t - 1, self.s_prev, self.a_prev, reward_term, value_term)
         self.updates += 1
 
@@ -403,7 +405,28 @@ def _reward(m: wire.Neighbour | None) -> float:
 
 
 def main(tc: TransportConfig, rc: RunConfig, names: list[str]) -> int:
-    """Run distributors of a distributed run: one (`dvf node --id D1`) or several in one process (`--id D1,D2`)."""
+    """Run distributors of a distributed run: one (`dvf node --id D1`) or several in one process (`--id D1,D2`).
+
+    A lone node runs its kernels interpreted (numba's load would double its start-up and memory); a
+    group runs them compiled, which loads numba once for all its nodes and costs each a fraction.
+    """
     if len(names) == 1:
         return serve(lambda svc: Node(svc, rc, names[0]), tc, rc, "node", names[0], f"node-{names[0]}")
-    return serve_group(lambda svc, name: Node(svc, rc, name), tc, rc, "node", names, f"node-{names[0]}-{names[-1]}")
+    return serve_group(lambda svc, name: Node(svc, rc, name, compiled=True), tc, rc, "node", names,
+                       f"node-{names[0]}-{names[-1]}")
+
+
+def warm_kernels() -> None:
+    """Compile (or load from numba's cache) the kernels a group of nodes runs, e.g. while building an image."""
+    from dvf.config import ExperimentConfig
+
+    g, cfg = load_grid("B"), ExperimentConfig()
+    s = np.zeros((1, 1), dtype=np.int64)
+    for budget in (cfg.learning.table_budget_mib, 0.0):  # dense tables, then sparse ones
+        timeline = Timeline(cfg.protocol, replace(cfg.learning, table_budget_mib=budget))
+        agents = TabularAgents(g.n_states[[0]], g.n_actions[[0]], [0], [0], timeline, compiled=True)
+        a, _ = agents.act(1, s)
+        agents.values(s)
+        agents.learn(1, s, a, np.zeros((1, 1)), np.zeros((1, 1)))
+    spaces.requests(spaces.view_index(g).select(np.array([0])), a, compiled=True)
+    ql.weighted_sum(np.ones((1, 1, 2)), np.ones((1, 2)), compiled=True)

@@ -175,10 +175,10 @@ def _requests(a, owner, action_mult):
     return out
 
 
-def requests(vw: ViewIndex, a: np.ndarray) -> np.ndarray:
+def requests(vw: ViewIndex, a: np.ndarray, compiled: bool | None = None) -> np.ndarray:
     """(B, V) per-line requests in {-1, 0, +1} from joint actions (B, N)."""
     a = np.ascontiguousarray(a, dtype=np.int64)
-    return _requests(a, vw.owner, vw.action_mult, compiled=compiled_for(a.shape[0]))
+    return _requests(a, vw.owner, vw.action_mult, compiled=compiled_for(a.shape[0], compiled))
 
 
 def joint_action(vw: ViewIndex, req: np.ndarray) -> np.ndarray:

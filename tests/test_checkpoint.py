@@ -288,6 +288,23 @@ def test_save_refuses_to_overwrite_a_corrupt_file(path):
     assert ck.load(path)[1] == {"tick": 2}
 
 
+def test_save_reads_back_only_a_file_it_did_not_write_last(path, monkeypatch):
+    ours = ck.save(path, small_arrays(), {"tick": 1})
+    reads = []
+    real_read = ck._read
+    monkeypatch.setattr(ck, "_read", lambda *a, **k: reads.append(a[0]) or real_read(*a, **k))
+    ours = ck.save(path, small_arrays(), {"tick": 2}, ours=ours)
+    assert reads == []  # its own file, unchanged: not read again
+    assert ck.load(path)[1] == {"tick": 2}
+    reads.clear()
+    bad = bytearray(path.read_bytes())
+    bad[20] ^= 0x01
+    path.write_bytes(bad)  # changed since: the identity differs, so it is read, and refused
+    with pytest.raises(CheckpointError, match="refusing to overwrite"):
+        ck.save(path, small_arrays(), {"tick": 3}, ours=ours)
+    assert reads == [path] and path.read_bytes() == bad
+
+
 def test_save_refuses_to_overwrite_another_version_or_foreign_file(path):
     ck.save(path, small_arrays(), {"tick": 1})
     rewrite_version(path, 99)
