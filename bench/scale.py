@@ -121,16 +121,21 @@ def plot(engine: list[dict], dist: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-    if engine:
+    if not engine:
+        ax[0].set_axis_off()
+    else:
         n = [e["n"] for e in engine]
         ax[0].loglog(n, [e["us_per_run_tick"] for e in engine], "o-", label="engine")
         ax[0].loglog(n, [engine[0]["us_per_run_tick"] * k / n[0] for k in n], "--", color="grey", label="linear")
         ax[0].set(xlabel="distributors", ylabel="us per run-tick", title="in-process engine")
         ax[0].legend()
-    for label in sorted({(d["topology"], d["layout"] == "1 per process") for d in dist}):
-        pts = [d for d in dist if (d["topology"], d["layout"] == "1 per process") == label]
-        ax[1].plot([d["n"] for d in pts], [d["ticks_per_s"] for d in pts], "o-",
-                   label=f"{label[0]}, {'a process per distributor' if label[1] else 'node groups (auto)'}")
+    for topo in sorted({d["topology"] for d in dist}):
+        for per_process, what in ((1, "a process per distributor"), (0, "auto node groups")):
+            # A run stands for every --nodes-per-process that gives its layout (auto on a small grid is 1).
+            pts = [d for d in dist if d["topology"] == topo and per_process in d["per_process"]]
+            if pts:
+                ax[1].plot([d["n"] for d in pts], [d["ticks_per_s"] for d in pts], "o-",
+                           label=f"topology {topo}, {what}")
     ax[1].set(xlabel="distributors", ylabel="ticks/s", title="dvf up")
     if dist:
         ax[1].legend()
@@ -177,13 +182,14 @@ def main() -> int:
     layouts = [int(x) for x in args.layouts.split(",") if x]
     for n in [int(x) for x in args.distributed.split(",") if x]:
         for topo in topologies:
-            seen = set()
+            seen: dict[tuple[int, ...], dict] = {}
             for per_process in layouts:
                 sizes_here = tuple(len(x) for x in node_groups([f"D{i}" for i in range(n)], per_process))
                 if sizes_here in seen:  # auto is one per process on small grids: run it once
+                    seen[sizes_here]["per_process"].append(per_process)
                     continue
-                seen.add(sizes_here)
-                d = distributed_point(grid_file(out, n), topo, per_process, args.ticks, out)
+                d = seen[sizes_here] = distributed_point(grid_file(out, n), topo, per_process, args.ticks, out)
+                d["per_process"] = [per_process]
                 dist.append(d)
                 print(f"dvf up  {d['n']:>4} distributors, {topo:>6}, {d['node_processes']:>3} node processes "
                       f"({d['layout']}): first tick {d['startup_s']:.1f} s after launch, {d['ticks_per_s']} ticks/s, "
