@@ -1,12 +1,15 @@
 """The message floor of a tick: a grid's exact message pattern over Zenoh with no computation at all.
 
-Usage: python bench/floor.py [--grid B,D] [--ticks 5000]
+Usage: python bench/floor.py [--grid B,D] [--ticks 5000] [--nodes-per-process 1,4]
 
-One "plant" process puts an observation for every distributor and waits for every request; one
-process per distributor answers each observation with a request and a neighbour message and
-waits for its neighbours' messages, as `dvf up` does, with the same sessions, publishers and
-receive path (dvf.service), but no decoding, learning or physics. Its tick rate is the ceiling
-any implementation of the design reaches on this machine with zenoh-python; the real run's rate
+One "plant" process puts an observation for every distributor and waits for every request; each
+distributor answers each observation with a request and a neighbour message and waits for its
+neighbours' messages, as `dvf up` does, with the same sessions, publishers and receive path
+(dvf.service), but no decoding, learning or physics. With --nodes-per-process K the distributors
+run K to a process on one session, each with its own subscriptions and token, as node groups do
+(and the real run is `dvf up --nodes-per-process K`); each K in the list is measured in turn. Its
+tick rate is the ceiling any implementation of the design reaches on this machine with
+zenoh-python in that layout; the real run's rate
 is printed beside it, from a `dvf up` of the same length, with each process's CPU per tick (start-up
 taken off) and a node's and the plant's own work: that CPU minus the floor's.
 """
@@ -32,30 +35,54 @@ def _tick_of(payload: bytes) -> int:
     return int.from_bytes(payload[:4], "little")
 
 
-def node(endpoint: str, grid: str, name: str, ticks: int) -> None:
+def node(endpoint: str, grid: str, names: list[str], ticks: int) -> None:
+    """Distributors `names` in this process on one session, each as the tick loop of a node moves."""
     from dvf.service import Service
     from dvf.transport import TransportConfig
     from plant.grid import load_grid
 
     g = load_grid(grid)
-    nbrs = [g.distributors[j] for j in g.neighbours[g.node_index(name)]]
-    with Service(TransportConfig(connect=(endpoint,), listen=("tcp/127.0.0.1:0",)), "floor", "node", name) as svc:
-        svc.subscribe(f"floor/obs/{name}", "obs")
-        for j in nbrs:
-            svc.subscribe(f"floor/nb/{j}", "nb")
-        req, nb = svc.publisher(f"floor/req/{name}"), svc.publisher(f"floor/nb/{name}")
+    nbrs = {n: [g.distributors[j] for j in g.neighbours[g.node_index(n)]] for n in names}
+    with Service(TransportConfig(connect=(endpoint,), listen=("tcp/127.0.0.1:0",)), "floor", "node", names[0]) as svc:
+        pubs = {}
+        for n in names:  # what each node of a group declares, in its own name
+            svc.subscribe(f"floor/obs/{n}", f"obs/{n}")
+            for j in nbrs[n]:
+                svc.subscribe(f"floor/nb/{j}", f"nb/{n}")
+            pubs[n] = svc.publisher(f"floor/req/{n}"), svc.publisher(f"floor/nb/{n}")
         svc.watch_liveliness(svc.keys.alive_all)
-        svc.announce()
-        seen: dict[int, int] = {}  # tick -> neighbour messages of it so far
-        early: list = []  # observations that came while waiting for something else
+        tokens = [svc.session.liveliness().declare_token(svc.keys.alive("node", n, svc.instance)) for n in names]
+        seen: dict[str, dict[int, int]] = {n: {} for n in names}  # tick -> neighbour messages of it so far
+        early: dict[str, int] = dict.fromkeys(names, 0)  # observations that came while waiting for something else
+        t_of = dict.fromkeys(names, 0)  # the tick each node is at
+        acted = dict.fromkeys(names, False)  # whether it has put its request of that tick
         live: set[str] = set()
 
+        def advance(n: str) -> None:
+            while t_of[n] < ticks:
+                t = t_of[n]
+                if not acted[n]:
+                    if not early[n]:
+                        return
+                    early[n] -= 1
+                    body = t.to_bytes(4, "little") + PAYLOAD
+                    pubs[n][0].put(body)
+                    pubs[n][1].put(body)
+                    acted[n] = True
+                if seen[n].get(t, 0) < len(nbrs[n]):  # this tick's neighbour terms, as a learner waits
+                    return
+                seen[n].pop(t, None)
+                t_of[n], acted[n] = t + 1, False
+
         def take(item) -> None:
-            if item.tag == "nb":
+            kind, _, n = item.tag.partition("/")
+            if kind == "nb":
                 k = _tick_of(item.payload)
-                seen[k] = seen.get(k, 0) + 1
-            elif item.tag == "obs":
-                early.append(item)
+                seen[n][k] = seen[n].get(k, 0) + 1
+                advance(n)
+            elif kind == "obs":
+                early[n] += 1
+                advance(n)
             elif item.tag == "alive" and not item.delete:
                 live.add(item.key.split("/")[4])
 
@@ -68,20 +95,13 @@ def node(endpoint: str, grid: str, name: str, ticks: int) -> None:
             return True
 
         # A neighbour's token follows its subscriptions: once seen, puts to it are not lost.
-        if not pump(lambda: live >= set(nbrs)):
+        if not pump(lambda: live >= {j for n in names for j in nbrs[n]}):
             return
         cpu0 = _cpu_s()
-        for t in range(ticks):
-            if not pump(lambda: bool(early)):
-                return
-            early.pop()
-            body = t.to_bytes(4, "little") + PAYLOAD
-            req.put(body)
-            nb.put(body)
-            if not pump(lambda t=t: seen.get(t, 0) >= len(nbrs)):  # this tick's neighbour terms, as a learner waits
-                return
-            seen.pop(t, None)
+        if not pump(lambda: all(t >= ticks for t in t_of.values())):
+            return
         print(json.dumps({"tick_cpu_s": _cpu_s() - cpu0}), flush=True)  # the ticks' CPU, start-up left out
+        del tokens
 
 
 def _cpu_s() -> float:
@@ -89,7 +109,8 @@ def _cpu_s() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
-def plant(grid: str, ticks: int) -> dict:
+def plant(grid: str, ticks: int, per_process: int) -> dict:
+    from apps.launcher import node_groups
     from dvf.service import Service, wait_until
     from dvf.transport import TransportConfig, free_tcp_endpoint
     from plant.grid import load_grid
@@ -101,8 +122,9 @@ def plant(grid: str, ticks: int) -> dict:
         svc.watch_liveliness(svc.keys.alive_all)
         pubs = [svc.publisher(f"floor/obs/{d}") for d in g.distributors]
         svc.announce()
-        kids = [subprocess.Popen([sys.executable, __file__, "--node", ep, "--grid", grid, "--id", d,
-                                  "--ticks", str(ticks)], stdout=subprocess.PIPE, text=True) for d in g.distributors]
+        groups = node_groups(list(g.distributors), per_process)
+        kids = [subprocess.Popen([sys.executable, __file__, "--node", ep, "--grid", grid, "--id", ",".join(ds),
+                                  "--ticks", str(ticks)], stdout=subprocess.PIPE, text=True) for ds in groups]
         alive: set[str] = set()
 
         def all_live() -> bool:
@@ -133,17 +155,17 @@ def plant(grid: str, ticks: int) -> dict:
         node_cpu_s = [json.loads(k.communicate(timeout=30)[0].strip().splitlines()[-1])["tick_cpu_s"] for k in kids]
     dt = np.diff(stamps) * 1e6
     plant_cpu = (self1.ru_utime + self1.ru_stime - self0.ru_utime - self0.ru_stime) / ticks * 1e6
-    node_cpu = sum(node_cpu_s) / len(node_cpu_s) / ticks * 1e6
+    node_cpu = sum(node_cpu_s) / g.n_dist / ticks * 1e6  # per distributor
     return {"ticks_per_second": ticks / (stamps[-1] - stamps[0]), "p50_us": float(np.median(dt)),
             "p99_us": float(np.percentile(dt, 99)), "plant_cpu_us": plant_cpu, "node_cpu_us": node_cpu}
 
 
-def real_run(grid: str, ticks: int) -> dict:
+def real_run(grid: str, ticks: int, per_process: int) -> dict:
     with tempfile.TemporaryDirectory() as d:
         learn = ticks * 3 // 4
         p = subprocess.run([sys.executable, "-m", "apps.cli", "up", "--grid", grid, "--learn-steps", str(learn),
-                            "--eval-steps", str(ticks - learn), "--out", d], cwd=ROOT, capture_output=True,
-                           text=True)
+                            "--eval-steps", str(ticks - learn), "--nodes-per-process", str(per_process), "--out", d],
+                           cwd=ROOT, capture_output=True, text=True)
         if p.returncode != 0:
             raise SystemExit(f"dvf up failed: {p.stderr[-500:]}")
         return json.loads((Path(d) / "summary.json").read_text())
@@ -155,28 +177,43 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=5000)
     ap.add_argument("--node", help=argparse.SUPPRESS)
     ap.add_argument("--id", help=argparse.SUPPRESS)
+    ap.add_argument("--nodes-per-process", default="1", help="distributors per node process, a list to run in turn")
     ap.add_argument("--no-real", action="store_true", help="skip the dvf up run")
     a = ap.parse_args()
     if a.node:
-        node(a.node, a.grid, a.id, a.ticks)
+        node(a.node, a.grid, a.id.split(","), a.ticks)
         return
     for grid in a.grid.split(","):
-        f = plant(grid, a.ticks)
-        print(f"grid {grid} message floor (no computation): {f['ticks_per_second']:.0f} ticks/s, tick p50 "
-              f"{f['p50_us']:.0f} us, p99 {f['p99_us']:.0f} us; CPU per tick: plant {f['plant_cpu_us']:.0f} us, "
-              f"node mean {f['node_cpu_us']:.0f} us (start-up left out)")
-        if a.no_real:
-            continue
-        s = real_run(grid, a.ticks)
-        cpu = {w: v / a.ticks * 1e6 for w, v in s["tick_cpu_seconds"].items()}
-        nodes = [v for w, v in cpu.items() if w.startswith("node/")]
-        node_mean = sum(nodes) / len(nodes)
-        print(f"grid {grid} dvf up, same length: {s['ticks_per_second']:.0f} ticks/s, tick p50 "
-              f"{s['tick_us']['p50']:.0f} us, p99 {s['tick_us']['p99']:.0f} us "
-              f"({s['ticks_per_second'] / f['ticks_per_second']:.0%} of the floor, p99/p50 "
-              f"{s['tick_us']['p99'] / s['tick_us']['p50']:.1f}); CPU per tick without start-up: plant "
-              f"{cpu['plant/plant']:.0f} us (own work {cpu['plant/plant'] - f['plant_cpu_us']:.0f} us), node mean "
-              f"{node_mean:.0f} us, max {max(nodes):.0f} us (own work {node_mean - f['node_cpu_us']:.0f} us)")
+        for k in (int(x) for x in a.nodes_per_process.split(",")):
+            _compare(grid, a.ticks, k, a.no_real)
+
+
+def _compare(grid: str, ticks: int, k: int, no_real: bool) -> None:
+    """The floor of one grid and layout, then the real run beside it."""
+    from apps.launcher import node_groups
+    from plant.grid import load_grid
+
+    f = plant(grid, ticks, k)
+    what = f"grid {grid}, {k} per node process,"
+    print(f"{what} message floor (no computation): {f['ticks_per_second']:.0f} ticks/s, tick p50 "
+          f"{f['p50_us']:.0f} us, p99 {f['p99_us']:.0f} us; CPU per tick: plant {f['plant_cpu_us']:.0f} us, "
+          f"node mean {f['node_cpu_us']:.0f} us per distributor (start-up left out)")
+    if no_real:
+        return
+    s = real_run(grid, ticks, k)
+    cpu = {w: v / ticks * 1e6 for w, v in s["tick_cpu_seconds"].items()}
+    # Each node of a group reports its process's CPU: count each process once, then share it out.
+    groups = node_groups(list(load_grid(grid).distributors), k)
+    node_mean = sum(max(cpu[f"node/{d}"] for d in ds) for ds in groups) / sum(len(ds) for ds in groups)
+    node_max = max(max(cpu[f"node/{d}"] for d in ds) / len(ds) for ds in groups)
+    print(f"{what} dvf up, same length: {s['ticks_per_second']:.0f} ticks/s, tick p50 "
+          f"{s['tick_us']['p50']:.0f} us, p99 {s['tick_us']['p99']:.0f} us "
+          f"({s['ticks_per_second'] / f['ticks_per_second']:.0%} of the floor, p99/p50 "
+          f"{s['tick_us']['p99'] / s['tick_us']['p50']:.1f}); CPU per tick without start-up: plant "
+          f"{cpu['plant/plant']:.0f} us (own work {cpu['plant/plant'] - f['plant_cpu_us']:.0f} us), node mean "
+          f"{node_mean:.0f} us, max {node_max:.0f} us per distributor (own work "
+          f"{node_mean - f['node_cpu_us']:.0f} us)")
+
 
 if __name__ == "__main__":
     sys.path.insert(0, str(ROOT))
