@@ -9,6 +9,8 @@ import math
 import os
 import struct
 import tempfile
+import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -262,6 +264,8 @@ def save(path: Path, arrays: dict[str, np.ndarray], meta: dict, *, force: bool =
                 os.unlink(tmp)
 
 
+SAVE_BEHIND_TIMEOUT_S = 300.0  # s a background save may take before the next save gives up on it
+
 # Snapshots each process keeps: processes run within one snapshot interval of each other, so the newest
 # two always include one that every process holds (README "Exact recovery").
 SNAPSHOTS_KEPT = 2
@@ -277,6 +281,8 @@ class RoleCheckpoint:
         self.path = Path(directory) / f"{name}.ckpt" if directory else None
         self.meta = {"role": role, "id": ident, "digest": digest}
         self._ours: tuple[int, int, int, int] | None = None  # file_id of the checkpoint this process last wrote
+        self._behind: threading.Thread | None = None  # a save_behind still writing
+        self._behind_error: BaseException | None = None
 
     @property
     def enabled(self) -> bool:
@@ -292,6 +298,43 @@ class RoleCheckpoint:
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._ours = save(self.path, arrays, {**self.meta, **meta}, ours=self._ours)
+
+    def save_behind(self, arrays: dict[str, np.ndarray], then: Callable[[dict[str, np.ndarray]], None] | None = None,
+                    **meta) -> None:
+        """save() of copies of `arrays` in a background thread; then(copies) once the file is in place.
+
+        The caller goes on at once (a large table's write and fsync no longer stall its ticks). The
+        previous one is waited for first, and its error, if it had one, is raised here.
+        """
+        if self.path is None:  # nothing to write: what follows it happens now
+            if then is not None:
+                then(arrays)
+            return
+        self.wait_saved()
+        copies = {k: np.array(v, copy=True) for k, v in arrays.items()}
+
+        def write() -> None:
+            try:
+                self.save(copies, **meta)
+                if then is not None:
+                    then(copies)
+            except BaseException as e:  # noqa: BLE001 - raised in the caller's thread by wait_saved
+                self._behind_error = e
+
+        self._behind = threading.Thread(target=write, name=f"save-{self.path.name}", daemon=True)
+        self._behind.start()
+
+    def wait_saved(self, timeout_s: float = SAVE_BEHIND_TIMEOUT_S) -> None:
+        """Wait for a save_behind still writing; raise its error, if it had one."""
+        t, self._behind = self._behind, None
+        if t is not None:
+            t.join(timeout_s)
+            if t.is_alive():
+                raise _error(self.path, f"a background save took more than {timeout_s:g} s",
+                             "check that the disk is not full or stalled")
+        e, self._behind_error = self._behind_error, None
+        if e is not None:
+            raise e
 
     # ---- snapshots of exact recovery: one file per tick boundary, the newest SNAPSHOTS_KEPT kept ---------------
     def _snapshot_path(self, tick: int) -> Path:

@@ -41,6 +41,16 @@ def wants_sparse(entries_per_node: list[int], n_runs: int, budget_mib: float) ->
             or sum(entries_per_node) * n_runs * 4 > physical_memory_bytes() // 2)
 
 
+def tables_sha256(arrays: dict[str, np.ndarray]) -> str:
+    """TabularAgents.table_sha256 of the arrays its table_arrays() gave (a checkpoint's copy, say)."""
+    if "keys" not in arrays:
+        h = hashlib.sha256()
+        for x in arrays.values():
+            h.update(np.ascontiguousarray(x))  # the C-order bytes, without a copy of a big table
+        return h.hexdigest()
+    return hashlib.sha256(arrays["keys"].tobytes() + arrays["rows"][arrays["ids"]].tobytes()).hexdigest()
+
+
 class TabularAgents:
     """Q tables of B runs x N nodes; the engine holds all nodes, a node process holds itself (1 x 1).
 
@@ -135,13 +145,7 @@ class TabularAgents:
 
     def table_sha256(self) -> str:
         """Digest of the tables: of the dense bytes, or of the written rows in key order (sparse)."""
-        if self.sparse is None:
-            h = hashlib.sha256()
-            for x in self.table_arrays().values():
-                h.update(np.ascontiguousarray(x))  # the C-order bytes, without a copy of a big table
-            return h.hexdigest()
-        a = self.sparse.arrays()
-        return hashlib.sha256(a["keys"].tobytes() + a["rows"][a["ids"]].tobytes()).hexdigest()
+        return tables_sha256(self.table_arrays())
 
     def dense_tables(self) -> np.ndarray:
         """(B, entries) float32 tables, sparse ones expanded (for digests and tests of small grids)."""

@@ -15,7 +15,7 @@ from dvf.service import HELLO_EVERY_S, Role, RunError, Service, Steps, serve, se
 from dvf.ticks import Timeline, act_and_value
 from dvf.transport import TransportConfig
 from node_agent import qlearning as ql
-from node_agent.agent import TabularAgents
+from node_agent.agent import TabularAgents, tables_sha256
 from node_agent.weights import SPARSE_WEIGHTS_MIN_DIST, needs_neighbours, weight_rows
 from plant import spaces, topology
 from plant.grid import load_grid
@@ -76,9 +76,23 @@ class Node(Role):
             self.updates = int(got[1].get("updates", 0))
 
     def save_checkpoint(self) -> None:
-        """Write the table atomically (exact recovery keeps only its snapshots)."""
+        """Write the table atomically (exact recovery keeps only its snapshots), after any save still writing."""
         if not self.exact:
-            self.ckpt.save(self.agents.table_arrays(), tick=-1 if self.t is None else self.t, updates=self.updates)
+            try:
+                self.ckpt.wait_saved()
+            finally:  # a failed periodic save is reported, but the table is saved first
+                self.ckpt.save(self.agents.table_arrays(), tick=-1 if self.t is None else self.t,
+                               updates=self.updates)
+
+    def _checkpoint_behind(self) -> None:
+        """The periodic checkpoint, written in the background; its log (and digest) once the file is in place.
+
+        What a restart must get back: its restore event repeats this digest.
+        """
+        tick = self.t
+        self.ckpt.save_behind(self.agents.table_arrays(),
+                              lambda a: self.svc.log(tick, "checkpoint", q_sha256=tables_sha256(a)),
+                              tick=tick, updates=self.updates)
 
     def _save_snapshot(self) -> None:
         """Snapshot of tick boundary self.t: the table and the transition the next update is of."""
@@ -342,9 +356,7 @@ class Node(Role):
                 self._save_snapshot()
                 self.svc.log(self.t, "checkpoint", q_sha256=self.q_sha256())
             elif every and self.t % every == 0:
-                self.save_checkpoint()
-                # What a restart must get back: a restore event repeats this digest.
-                self.svc.log(self.t, "checkpoint", q_sha256=self.q_sha256())
+                self._checkpoint_behind()
 
     def stop(self) -> int:
         """Bye, with the table's digest, the update counts, the bad messages and the CPU used."""

@@ -305,6 +305,27 @@ def test_save_reads_back_only_a_file_it_did_not_write_last(path, monkeypatch):
     assert reads == [path] and path.read_bytes() == bad
 
 
+def test_save_behind_writes_a_copy_and_reports_once_the_file_is_in_place(tmp_path):
+    rc = ck.RoleCheckpoint(str(tmp_path), "node-D0", "node", "D0", "abc")
+    q = np.arange(1000, dtype=np.float32)
+    seen = []
+    rc.save_behind({"q": q}, lambda a: seen.append((rc.path.exists(), a["q"].copy())), tick=5)
+    q[:] = -1  # the caller goes on with its table at once
+    rc.wait_saved()
+    arrays, meta = rc.load()
+    assert meta["tick"] == 5 and np.array_equal(arrays["q"], np.arange(1000, dtype=np.float32))
+    assert seen[0][0] and np.array_equal(seen[0][1], arrays["q"])
+
+
+def test_a_failed_save_behind_is_raised_by_the_next_save(tmp_path, monkeypatch):
+    rc = ck.RoleCheckpoint(str(tmp_path), "node-D0", "node", "D0", "abc")
+    monkeypatch.setattr(ck, "save", lambda *a, **k: (_ for _ in ()).throw(ck._error(rc.path, "disk full", "free some")))
+    rc.save_behind({"q": np.zeros(3)}, tick=1)
+    with pytest.raises(CheckpointError, match="disk full"):
+        rc.save_behind({"q": np.zeros(3)}, tick=2)
+    rc.wait_saved()  # reported once
+
+
 def test_save_refuses_to_overwrite_another_version_or_foreign_file(path):
     ck.save(path, small_arrays(), {"tick": 1})
     rewrite_version(path, 99)
