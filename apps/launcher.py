@@ -247,6 +247,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"mesh: every process a Zenoh peer; router: a dvf router and its clients; auto: mesh up to "
                         f"{MESH_MAX_DISTRIBUTORS} distributors, router beyond (default auto)")
     p.add_argument("--nodes-per-process", type=int, default=0, metavar="K",
-                   help=f"distributors per node process, a thread each on one session; 0: auto (1 up to "
+                   help=f"distributors per node process, sharing its session and thread; 0: auto (1 up to "
                         f"{MESH_MAX_DISTRIBUTORS} distributors, {AUTO_NODES_PER_PROCESS} beyond; default 0)")
     p.set_defaults(func=cmd_up)

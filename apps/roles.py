@@ -60,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("node", help="one distributor process of a distributed run")
     p.add_argument("--id", required=True, action="append",
-                   help="distributor id, e.g. D2; several (--id D1,D2 or repeated) run in one process, a thread each")
+                   help="distributor id, e.g. D2; several (--id D1,D2 or repeated) run in one process on one session")
     flags.add_run(p)
     flags.add_transport(p)
     p.set_defaults(func=cmd_node, end_process=True)

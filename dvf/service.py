@@ -110,14 +110,7 @@ class Service:
             if session is not None and self._shared is None:
                 session.close()
 
-        # A daemon thread with a deadline: a process that has done its work must end even if zenoh's
-        # close blocks (a run's orchestrator once sat in it for minutes after its summary was written).
-        closer = threading.Thread(target=close, name="zenoh-close", daemon=True)
-        closer.start()
-        closer.join(CLOSE_TIMEOUT_S)
-        if closer.is_alive():
-            print(f"dvf {self.role} {self.ident}: the zenoh session did not close within {CLOSE_TIMEOUT_S:g} s; "
-                  f"ending without it", file=sys.stderr, flush=True)
+        close_within(close, f"{self.role} {self.ident}")
 
     # ---- receiving ---------------------------------------------------------------------------
     def subscribe(self, key: str, tag: str) -> None:
@@ -427,6 +420,20 @@ def serve(make: Callable[[Service], Role], tc: TransportConfig, rc: RunConfig, r
         return stopped_code
 
 
+def close_within(close: Callable[[], None], who: str) -> None:
+    """close() in a daemon thread, given CLOSE_TIMEOUT_S to finish; a line on stderr if it does not.
+
+    A process that has done its work must end even if zenoh's close blocks (a run's orchestrator once
+    sat in it for minutes after its summary was written).
+    """
+    closer = threading.Thread(target=close, name="zenoh-close", daemon=True)
+    closer.start()
+    closer.join(CLOSE_TIMEOUT_S)
+    if closer.is_alive():
+        print(f"dvf {who}: the zenoh session did not close within {CLOSE_TIMEOUT_S:g} s; ending without it",
+              file=sys.stderr, flush=True)
+
+
 def as_steps(result: Any) -> Steps:
     """A role method's result as steps: its own if it has them (a generator), else none."""
     if isinstance(result, Generator):
@@ -473,23 +480,21 @@ def serve_group(make: Callable[[Service, str], Role], tc: TransportConfig, rc: R
     try:
         for svc in services:
             svc.__enter__()
-        group = Group(services, [make(svc, ident) for svc, ident in zip(services, idents, strict=True)])
+        group = Group(inbox, services, [make(svc, ident) for svc, ident in zip(services, idents, strict=True)])
         return run_profiled(group.run, profile_name)
     except Stop:
         return stopped_code
     finally:
         for svc in services:
             svc.__exit__(None, None, None)
-        closer = threading.Thread(target=session.close, name="zenoh-close", daemon=True)
-        closer.start()
-        closer.join(CLOSE_TIMEOUT_S)
+        close_within(session.close, f"{role} {idents[0]}-{idents[-1]}")
 
 
 class Group:
     """Roles whose steps take turns in one thread, resumed by their own inbox items or their timeouts."""
 
-    def __init__(self, services: list[Service], roles: list[Role]) -> None:
-        self.services, self.roles = services, roles
+    def __init__(self, inbox: queue.SimpleQueue[Item], services: list[Service], roles: list[Role]) -> None:
+        self.inbox, self.services, self.roles = inbox, services, roles
         self.steps: dict[int, Steps] = {}
         self.due: dict[int, float] = {}  # role -> monotonic time its current wait ends
         self._heap: list[tuple[float, int]] = []  # (time, role) of every wait; stale where due differs
@@ -501,7 +506,7 @@ class Group:
             self.steps[k] = r.steps()
             self._advance(k, None)
         try:
-            while self.steps:
+            while True:
                 self._expire()
                 if not self.steps:
                     break
@@ -538,7 +543,7 @@ class Group:
 
     def _get(self, timeout: float) -> Item | None:
         try:
-            return self.services[0]._q.get(timeout=min(max(0.0, timeout), 0.5))
+            return self.inbox.get(timeout=min(max(0.0, timeout), 0.5))
         except queue.Empty:
             return None
 
