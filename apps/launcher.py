@@ -162,6 +162,8 @@ def _supervise(rows: list[dict], procs: list[subprocess.Popen], logs: Path) -> i
             print(f"dvf up: the orchestrator was killed (signal {-code}); the run goes on: restart it with "
                   f"the argv in {logs.parent / 'pids.json'}", file=sys.stderr)
         if code is not None and not orchestrator_killed:
+            if code != 0:
+                _explain_unseen(rows, procs, logs)
             _end_run(rows, procs, orchestrator)
             return code
         if orchestrator_killed and plant.poll() is not None:
@@ -175,6 +177,48 @@ def _supervise(rows: list[dict], procs: list[subprocess.Popen], logs: Path) -> i
                 _stop(procs, grace=STOP_GRACE_S, term_first=True)
                 return 2
         time.sleep(POLL_S)
+
+
+def _explain_unseen(rows: list[dict], procs: list[subprocess.Popen], logs: Path) -> None:
+    """After a start timeout: what each process the orchestrator never saw is doing, as seen from here."""
+    event = last_event(logs.parent / "events.jsonl", "start-timeout")
+    unseen = set(event.get("unseen", [])) if event else set()
+    for row, p in zip(rows, procs, strict=True):
+        hit = sorted(members_of(row) & unseen)
+        if not hit:
+            continue
+        state = (f"running (pid {p.pid}) but never linked to the orchestrator" if p.poll() is None
+                 else f"not running (exit {p.returncode})")
+        log = logs / f"{row['role']}-{row['id']}.log"
+        print(f"dvf up: {', '.join(hit[:4])}{' ...' if len(hit) > 4 else ''}: {state}; {log} ends: {last_line(log)}",
+              file=sys.stderr)
+
+
+def members_of(row: dict) -> set[str]:
+    """The processes ("role/id") a pids.json row runs: a node row's --id list, or its role and id."""
+    if row["role"] == "node" and "--id" in row["argv"]:
+        ids = row["argv"][row["argv"].index("--id") + 1]
+        return {f"node/{d}" for d in ids.split(",")}
+    return {f"{row['role']}/{row['id']}"}
+
+
+def last_event(path: Path, event: str) -> dict | None:
+    """The last record of `event` in the end of an events.jsonl (None if none or unreadable)."""
+    try:
+        with path.open("rb") as f:
+            f.seek(max(0, f.seek(0, os.SEEK_END) - 262144))
+            lines = f.read().decode(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        if f'"{event}"' in line:
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(rec, dict) and rec.get("event") == event:
+                return rec
+    return None
 
 
 def last_line(path: Path) -> str:

@@ -32,6 +32,10 @@ HELLO_EVERY_S = 0.5  # s between repeated hello / ready logs while a process wai
 # a restart after kill -9 can see its predecessor's token until the peers notice the closed link.
 DUPLICATE_GRACE_S = 5.0
 CLOSE_TIMEOUT_S = 5.0  # s the session's close may take on the way out
+# After its bye a process stays until the orchestrator's stop no longer names it (it has the bye): a
+# put just before the session closes can be lost (seen once in 64 processes ending at once). Bounded.
+BYE_HEARD_TIMEOUT_S = 5.0  # s a process waits for that at most
+BYE_AGAIN_S = 0.5  # s between a process's byes while the stops still name it (and between those stops)
 
 Handler = Callable[[wire.Msg, str], None]  # (message, key it came on)
 # A role's work as steps: each yield says "handle my inbox for at most this many seconds, then resume me".
@@ -262,6 +266,9 @@ class Role:
         self._rollback: tuple[int, int] | None = None  # (epoch, tick) the orchestrator rolls back to
         self._go = 0  # the epoch whose go came
         self._started: tuple[float, float] | None = None  # (CPU s, s since launch) when start() succeeded
+        self.who = f"{self.ROLE}/{ident}"
+        self._stops = 0  # stops heard from the orchestrator
+        self._bye_owed = True  # whether the last stop named this process (its bye not yet heard)
         self._init_s = process_age_s()  # imports and the session open: s from launch to here
 
     def usage(self) -> dict[str, float | None]:
@@ -295,13 +302,38 @@ class Role:
                     break
                 except Hold as h:
                     yield from self._recover(h.epoch)
-            return self.stop()
+            code = self.stop()
+            yield from self._until_bye_heard()
+            return code
         finally:
             self.save_checkpoint()  # also on SIGTERM/SIGINT: nothing learned is lost
 
+    def _until_bye_heard(self) -> Steps:
+        """After the bye: wait for a stop that no longer names this process; a stop that still does gets it again.
+
+        Only while the orchestrator is alive, and BYE_HEARD_TIMEOUT_S at most.
+        """
+        deadline, seen, last_bye = time.monotonic() + BYE_HEARD_TIMEOUT_S, self._stops, time.monotonic()
+        while time.monotonic() < deadline and self.svc.members.alive("orchestrator/orchestrator"):
+            if self._stops > seen:
+                seen = self._stops
+                if not self._bye_owed:
+                    return
+                if time.monotonic() - last_bye >= BYE_AGAIN_S:
+                    self.stop()
+                    last_bye = time.monotonic()
+            yield 0.05
+
     # ---- exact recovery ----------------------------------------------------------------------------------
     def on_control(self, m: wire.Control) -> bool:
-        """Take a hold, rollback or go of exact recovery (the others are the role's); whether it was one."""
+        """Take a hold, rollback or go of exact recovery (the others are the role's); whether it was one.
+
+        A stop is noted (whether it still names this process as owing its bye) and left to the role.
+        """
+        if m.cmd == "stop":
+            self._stops += 1
+            self._bye_owed = self.who in m.expected
+            return False
         if m.cmd not in ("hold", "rollback", "go"):
             return False
         if not self.exact:

@@ -21,6 +21,7 @@ from plant import spaces, topology
 from plant.grid import load_grid
 
 AHEAD_TICKS = 2  # buffer neighbour messages at most this far ahead; further ones are dropped
+WAITING_EVERY_S = 2.0  # s between "waiting" logs (the peers not seen yet) while a node waits to start
 
 
 class Node(Role):
@@ -263,8 +264,14 @@ class Node(Role):
         svc = self.svc
         needed = self.peers()
         deadline, last, said_ready = time.monotonic() + self.rc.give_up_s, 0.0, False
+        last_waiting = time.monotonic()
         while not self.stopped:
-            if svc.members.all_alive(needed) and not self.duplicate():
+            unseen = [w for w in needed if not svc.members.alive(w)]
+            if unseen and time.monotonic() - last_waiting > WAITING_EVERY_S:
+                # For the orchestrator's start-timeout line: this node is linked but waits for these.
+                svc.log(0, "waiting", missing=unseen[:8])
+                last_waiting = time.monotonic()
+            if not unseen and not self.duplicate():
                 if not said_ready and self.restored_tick is not None:
                     svc.log(0, "restore", checkpoint_tick=self.restored_tick, updates=self.updates,
                             q_sha256=self.q_sha256())

@@ -13,7 +13,7 @@ from dvf import wire
 from dvf.config import RunConfig
 from dvf.membership import Change
 from dvf.results import record, write_summary
-from dvf.service import DUPLICATE_GRACE_S, Role, RunError, Service, cpu_seconds, serve
+from dvf.service import BYE_AGAIN_S, DUPLICATE_GRACE_S, Role, RunError, Service, cpu_seconds, serve
 from dvf.ticks import Timeline
 from dvf.transport import TransportConfig
 from plant.grid import load_grid
@@ -21,6 +21,7 @@ from plant.grid import load_grid
 WINDOW = 256  # ticks the plant may run ahead of the last cost the orchestrator has logged
 BYE_TIMEOUT_S = 5.0  # s for the byes of a small grid; each process adds BYE_PER_PROCESS_S (a big grid's end is busy)
 BYE_PER_PROCESS_S = 0.2
+BYE_GONE_S = 2.0  # s the byes of processes whose tokens are gone are still waited for (in flight)
 RESEND_AFTER_S = 3.0  # s without progress before asking the plant to resend costs
 
 
@@ -60,6 +61,7 @@ class Orchestrator(Role):
         self.progress = progress
         self.ready: dict[str, str] = {}  # "role/id" -> instance
         self.byes: dict[str, dict] = {}
+        self.waiting: dict[str, list[str]] = {}  # "role/id" -> the peers it last said it waits to see
         self.plant_bye_tick: int | None = None  # the tick the plant had reached when it said bye
         self.granted = 0
         self.costs = np.full(self.timeline.total, np.nan)
@@ -92,9 +94,10 @@ class Orchestrator(Role):
         return True
 
     # ---- inbox ---------------------------------------------------------------------------------
-    def _ctl(self, cmd: str, until: int, epoch: int = 0) -> None:
+    def _ctl(self, cmd: str, until: int, epoch: int = 0, expected: tuple[str, ...] | None = None) -> None:
+        """Publish a control; `expected` is the nodes to wait for, or for a stop the processes owing a bye."""
         self.svc.put(self.keys.ctl, wire.Control(self.keys.run, epoch, "orchestrator", cmd=cmd, until=until,
-                                                 expected=self.names))
+                                                 expected=self.names if expected is None else expected))
 
     def _on_member(self, c: Change) -> None:
         self.events.write("join" if c.joined else "leave", role=c.role, id=c.ident, instance=c.instance)
@@ -108,6 +111,9 @@ class Orchestrator(Role):
             return
         if m.event in ("holding", "rolled-back"):
             self._on_recovery_reply(who, m)
+        if m.event == "waiting":
+            peers = m.data.get("missing")
+            self.waiting[who] = [str(w)[:64] for w in peers[:8]] if isinstance(peers, list) else []
         if m.event == "bye":
             self.byes[who] = m.data
             if who == "plant/plant":  # the highest: a forged early bye cannot undo the real one
@@ -223,6 +229,8 @@ class Orchestrator(Role):
             return False
         if not restored and not self.wait(lambda: not self.duplicate() and self.need <= set(self.ready),
                                           self.rc.start_timeout_s):
+            unseen, linked = self._not_ready()
+            self.events.write("start-timeout", unseen=unseen, linked=linked)
             raise OrchestratorError(f"still waiting for {self._missing()} after {self.rc.start_timeout_s:g} s; "
                                     f"start them with the same --run-id {keys.run} and --connect to this process")
         self.taking_costs = True
@@ -238,17 +246,22 @@ class Orchestrator(Role):
             self.events.write("phase", phase=self.timeline.phase(0), tick=0)
         return True
 
+    def _not_ready(self) -> tuple[list[str], dict[str, list[str]]]:
+        """Who has not said ready: those whose token is not seen here, and the linked ones with what they wait for."""
+        missing = sorted(self.need - set(self.ready))
+        unseen = [w for w in missing if not self.svc.members.alive(w)]
+        return unseen, {w: self.waiting.get(w, []) for w in missing if w not in unseen}
+
     def _missing(self) -> str:
         """Who has not said ready, and how far each got: linked (its token is seen here) or not."""
-        missing = sorted(self.need - set(self.ready))
-        linked = [w for w in missing if self.svc.members.alive(w)]
-        unseen = [w for w in missing if w not in linked]
+        unseen, linked = self._not_ready()
         parts = []
         if unseen:
             parts.append(f"{', '.join(unseen[:12])}{' ...' if len(unseen) > 12 else ''} ({len(unseen)}: no token seen: "
                          f"not started, still starting, or not linked to this process)")
         if linked:
-            parts.append(f"{', '.join(linked[:12])}{' ...' if len(linked) > 12 else ''} ({len(linked)}: linked, not "
+            waits = [f"{w} (waits for {', '.join(p)})" if p else w for w, p in list(linked.items())[:12]]
+            parts.append(f"{', '.join(waits)}{' ...' if len(linked) > 12 else ''} ({len(linked)}: linked, not "
                          f"ready: waiting for their own peers, or running another configuration)")
         return "; ".join(parts)
 
@@ -308,8 +321,7 @@ class Orchestrator(Role):
         """Tell every process to stop, collect their byes, write summary.json."""
         total, wall = self.timeline.total, self.wall_s
         self.taking_costs = False
-        self._ctl("stop", total)
-        self.wait(lambda: len(self.byes) >= len(self.need), BYE_TIMEOUT_S + BYE_PER_PROCESS_S * len(self.need))
+        self._collect_byes(total)
         rec = record(self.grid.name, self.rc.algorithm, self.rc.trial, self.rc.experiment, self.costs)
         nodes = {w.split("/")[1]: d for w, d in self.byes.items() if w.startswith("node/")}
         bad = {w: d.get("bad", {}) for w, d in self.byes.items() if d.get("bad")}
@@ -331,12 +343,32 @@ class Orchestrator(Role):
                   f"eval avg cost {rec.eval_avg_cost}, wrote {path}", file=sys.stderr)
         return 0
 
+    def _collect_byes(self, total: int) -> None:
+        """Stop every process, naming those whose bye is missing, until each has said it (then a last stop).
+
+        The stop goes again every BYE_AGAIN_S, and a process it names says bye again; bounded by the bye
+        timeout, or by BYE_GONE_S once every process still owing is gone.
+        """
+        deadline = time.monotonic() + BYE_TIMEOUT_S + BYE_PER_PROCESS_S * len(self.need)
+        gone_since: float | None = None
+        while True:
+            owed = tuple(sorted(self.need.difference(self.byes)))
+            self._ctl("stop", total, expected=owed)
+            now = time.monotonic()
+            if not owed or now > deadline:
+                return
+            if any(self.svc.members.alive(w) for w in owed):
+                gone_since = None
+            elif now - (gone_since := gone_since or now) > BYE_GONE_S:
+                return
+            self.wait(lambda: not (self.need.difference(self.byes)), BYE_AGAIN_S)
+
     def run(self) -> int:
         """The run; a run that cannot go on tells the plant and nodes to stop too."""
         try:
             return super().run()
         except OrchestratorError:
-            self._ctl("stop", 0)  # let the plant and nodes exit too
+            self._ctl("stop", 0, expected=())  # let the plant and nodes exit too
             raise
         finally:
             self.events.close()

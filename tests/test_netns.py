@@ -317,6 +317,10 @@ def test_four_hosts_of_sixteen_distributors_as_clients_of_a_router(farm, tmp_pat
     summary = read_summary(out)
     assert summary["runs"][0]["cost_series_sha256"] == engine_sha256(str(grid), "dvf", steps_cfg(learn, evals))
     assert summary["held_ticks"] == 0
-    assert len(summary["nodes"]) == 64, sorted(set(g.distributors) - set(summary["nodes"]))  # every bye came
+    missing = sorted(set(g.distributors) - set(summary["nodes"]))  # every bye came
+    assert not missing, (missing, [e for e in ev.poll() if e.get("who") in {f"node/{d}" for d in missing}
+                                   and e["event"] != "cost"][-5:],
+                         "\n".join((tmp_path / f"proc-{d}.log").read_text()[-1500:] for d in missing),
+                         (tmp_path / "proc-orch.log").read_text()[-1500:])
     print(f"4 hosts x 16 distributors through a router: first tick {started_s:.1f} s after the first launch, "
           f"{summary['ticks_per_second']} ticks/s, tick p50 {summary['tick_us']['p50'] / 1000:.1f} ms")

@@ -219,18 +219,120 @@ def test_recovery_commands_outside_exact_recovery_and_bad_snapshot_lists_are_ref
         run_config(recovery="sometimes")
 
 
+class _Byer(Role):
+    """A role with no work: it only says bye (counted), so its steps after the bye can be driven by hand."""
+
+    ROLE = "node"
+
+    def __init__(self, svc: Service, rc: RunConfig) -> None:
+        super().__init__(svc, rc, "D0", "node-D0")
+        self.byes = 0
+
+    def start(self) -> bool:
+        return True
+
+    def ticks(self) -> None:
+        return None
+
+    def stop(self) -> int:
+        self.byes += 1
+        return 0
+
+
+def test_a_process_says_bye_again_until_a_stop_no_longer_names_it(monkeypatch):
+    """A bye lost at the session's close is said again: a process stays until the orchestrator has it."""
+    monkeypatch.setattr("dvf.service.BYE_AGAIN_S", 0.0)
+    rc = run_config()
+    role = _Byer(offline("node", "D0", rc), rc)
+    orch_token = role.keys.alive("orchestrator", "orchestrator", "0" * 24)
+    role.svc.members.update(orch_token, False)
+
+    def stop(*owed: str) -> None:
+        role.on_control(wire.Control(rc.run_id, 0, "orchestrator", cmd="stop", until=120, expected=owed))
+
+    steps = role.steps()
+    assert next(steps) > 0 and role.byes == 1  # bye said, waiting to hear that it came
+    assert steps.send(None) > 0 and role.byes == 1  # no stop yet: no second bye
+    stop("node/D3", "node/D0")  # the orchestrator still misses this bye
+    assert steps.send(None) > 0 and role.byes == 2
+    stop("node/D3")  # it has it now
+    with pytest.raises(StopIteration) as end:
+        steps.send(None)
+    assert end.value.value == 0 and role.byes == 2
+
+    gone = _Byer(offline("node", "D0", rc), rc)  # no orchestrator token: nobody to wait for
+    with pytest.raises(StopIteration):
+        next(gone.steps())
+    assert gone.byes == 1
+
+
+def test_the_orchestrator_stops_again_naming_whoever_still_owes_a_bye(tmp_path, monkeypatch):
+    """Each stop names the processes whose bye is missing; the last, once all are in, names none."""
+    rc = run_config()
+    orch = Orchestrator(offline("orchestrator", "orchestrator", rc), rc, tmp_path, progress=False)
+    stops: list[tuple[str, ...]] = []
+    arrivals = [["plant/plant", "node/D0", "node/D1"], [], ["node/D2", "node/D3"]]  # one wait brings none
+
+    def wait(ready, timeout_s):
+        for who in arrivals.pop(0) if arrivals else []:
+            orch.byes[who] = {}
+        return ready()
+
+    monkeypatch.setattr(orch, "_ctl", lambda cmd, until, epoch=0, expected=None: stops.append((cmd, expected)))
+    monkeypatch.setattr(orch, "wait", wait)
+    for who in orch.need:  # every token is seen
+        orch.svc.members.update(orch.keys.alive(*who.split("/"), "0" * 24), False)
+    try:
+        orch._collect_byes(120)
+    finally:
+        orch.events.close()
+    everyone = tuple(sorted(orch.need))
+    assert stops == [("stop", everyone), ("stop", ("node/D2", "node/D3")), ("stop", ("node/D2", "node/D3")),
+                     ("stop", ())]
+
+
 def test_a_start_that_times_out_says_how_far_each_missing_process_got(tmp_path):
     rc = run_config()
     orch = Orchestrator(offline("orchestrator", "orchestrator", rc), rc, tmp_path, progress=False)
     try:
         orch.ready = {"plant/plant": "i0", "node/D0": "i1"}
         orch.svc.members.update(orch.keys.alive("node", "D2", "0" * 24), False)  # linked, never ready
+        orch.svc.members.update(orch.keys.alive("node", "D1", "0" * 24), False)
+        # D1 said what it waits for (the untrusted list is cut to 8 names of at most 64 characters).
+        orch._on_log(wire.Log(rc.run_id, 0, "D1", event="waiting", data={"missing": ["node/D3", "x" * 99] * 9}),
+                     "dvf/x/log/node/D1")
         text = orch._missing()
     finally:
         orch.events.close()
-    assert text == ("node/D1, node/D3 (2: no token seen: not started, still starting, or not linked to this "
-                    "process); node/D2 (1: linked, not ready: waiting for their own peers, or running another "
-                    "configuration)")
+    assert orch.waiting["node/D1"] == ["node/D3", "x" * 64] * 4
+    assert text == ("node/D3 (1: no token seen: not started, still starting, or not linked to this process); "
+                    f"node/D1 (waits for {', '.join(['node/D3', 'x' * 64] * 4)}), node/D2 (2: linked, not ready: "
+                    "waiting for their own peers, or running another configuration)")
+
+
+def test_dvf_up_says_which_missing_process_runs_unlinked_and_what_the_others_wait_for(tmp_path, capfd):
+    """Issue 12: a node that runs but cannot reach the run (a wrong --connect) is named as such by dvf up."""
+    from dvf.transport import free_tcp_endpoint
+
+    common = ["--grid", "B", "--learn-steps", "50", "--eval-steps", "0", "--run-id", f"unlinked-{uuid.uuid4().hex[:8]}",
+              "--start-timeout", "8", "--checkpoint-dir", str(tmp_path / "checkpoints")]
+    rows = launcher.process_table("B", common, tmp_path, free_tcp_endpoint())
+    d3 = next(r for r in rows if r["id"] == "D3")
+    d3["argv"][d3["argv"].index("--connect") + 1] = free_tcp_endpoint()  # nobody listens there
+    old = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    try:
+        code = launcher._launch(rows, tmp_path)
+    finally:
+        signal.signal(signal.SIGTERM, old[0])
+        signal.signal(signal.SIGINT, old[1])
+    err = capfd.readouterr().err
+    assert code == 2, err
+    assert "node/D3 (1: no token seen" in err, err
+    assert "waits for node/D3" in err, err  # D3's neighbours are linked and say they wait for it
+    line = next(x for x in err.splitlines() if x.startswith("dvf up: node/D3:"))
+    assert f"running (pid {d3['pid']}) but never linked to the orchestrator" in line, line
+    timeout = [e for e in read_events(tmp_path) if e["event"] == "start-timeout"]
+    assert timeout and timeout[0]["unseen"] == ["node/D3"], timeout
 
 
 # ---- 6: duplicates are refused ---------------------------------------------------------------------------
