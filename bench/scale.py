@@ -1,11 +1,12 @@
 """How the engine and a distributed run grow with the grid, on generated radial feeders (`dvf gen --family tree`).
 
-Usage: python bench/scale.py [--engine 4,16,64,256] [--batch 40] [--engine-ticks 300]
+Usage: python bench/scale.py [--engine 4,16,64,256] [--batch 40] [--engine-ticks 1500]
                              [--distributed 16,32,64,128] [--topology auto] [--layouts 1,0] [--ticks 1500]
                              [--out runs/scale]
 
 Engine: run-ticks/s of a batch of runs, its cost per run-tick and per line, and the peak memory of
-the process (each size in its own process). Distributed: `dvf up` of the same grids, from launch to
+the process (each size in its own process; its first 2 ticks, which load the compiled kernels, are
+timed apart). Distributed: `dvf up` of the same grids, from launch to
 the first tick, ticks/s, tick p50/p99, the resident memory of each process mid-run, and messages
 published per tick; with --topology both, a peer mesh and clients of a router, back to back; each
 --layouts entry is a `--nodes-per-process` (1: a process per distributor; 0: dvf up's auto groups).
@@ -26,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+WARM_TICKS = 2  # engine ticks run before the timing starts (the tables' set-up and the kernels' load)
 
 
 def grid_file(out: Path, n: int) -> Path:
@@ -46,13 +48,18 @@ def engine_point(grid: str, batch: int, ticks: int) -> dict:
 
     g = load_grid(grid)
     cfg = ExperimentConfig(protocol=ProtocolConfig(learn_steps=ticks, eval_steps=0))
+    t0 = time.perf_counter()
     e = LocalEngine(g, cfg, [RunSpec("dvf", t) for t in range(batch)])
+    for _ in range(WARM_TICKS):  # numba's kernels load (or compile) once per process: timed apart
+        e.step()
+    load_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     e.run()
     wall = time.perf_counter() - t0
-    return {"n": g.n_dist, "lines": g.n_lines, "run_ticks_per_s": batch * ticks / wall,
-            "us_per_run_tick": 1e6 * wall / (batch * ticks),
-            "us_per_run_tick_line": 1e6 * wall / (batch * ticks * g.n_lines),
+    run_ticks = batch * (ticks - WARM_TICKS)
+    return {"n": g.n_dist, "lines": g.n_lines, "run_ticks_per_s": run_ticks / wall, "load_s": load_s,
+            "us_per_run_tick": 1e6 * wall / run_ticks,
+            "us_per_run_tick_line": 1e6 * wall / (run_ticks * g.n_lines),
             "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
@@ -147,7 +154,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--engine", default="4,16,64,256", help="engine grid sizes (distributors), '' for none")
     ap.add_argument("--batch", type=int, default=40)
-    ap.add_argument("--engine-ticks", dest="engine_ticks", type=int, default=300)
+    ap.add_argument("--engine-ticks", dest="engine_ticks", type=int, default=1500,
+                    help="ticks of each engine run (a sparse table's store grows with them)")
     ap.add_argument("--distributed", default="16,32,64,128", help="dvf up grid sizes, '' for none")
     ap.add_argument("--topology", default="auto", choices=("both", "mesh", "router", "auto"))
     ap.add_argument("--layouts", default="1,0", help="dvf up --nodes-per-process values to run (0: auto)")
@@ -174,7 +182,8 @@ def main() -> int:
         e = engine[-1]
         print(f"engine  {e['n']:>4} distributors {e['lines']:>4} lines: {e['run_ticks_per_s']:>9,.0f} run-ticks/s "
               f"(batch {args.batch}), {e['us_per_run_tick']:8.1f} us per run-tick, "
-              f"{e['us_per_run_tick_line']:.3f} us per run-tick and line, peak {e['peak_mib']:,.0f} MiB", flush=True)
+              f"{e['us_per_run_tick_line']:.3f} us per run-tick and line, peak {e['peak_mib']:,.0f} MiB "
+              f"(set-up and kernels {e['load_s']:.2f} s before)", flush=True)
     dist = []
     topologies = ("mesh", "router") if args.topology == "both" else (args.topology,)
     from apps.launcher import node_groups

@@ -85,6 +85,8 @@ class TabularAgents:
         self._keys = rng.key(timeline.protocol.seed, self.trials[None, :, None], streams[:, None, None],
                              self.node_ids[None, None, :])
         self._u_t0, self._u = -1, np.empty((0,))
+        # Sparse: the states of the last two acts and their rows (an act comes before the update of the one before).
+        self._acted: list[tuple[np.ndarray, np.ndarray]] = []
 
     def _draws(self, tick: int) -> np.ndarray:
         """(3, B, N) uniforms of tick; drawn for a block of ticks at once since they are pure."""
@@ -101,7 +103,10 @@ class TabularAgents:
         if self.timeline.learning.tie_break == "first":
             u = (u[0], u[1], np.zeros_like(u[2]))  # always the first tied action
         if self.sparse is not None:
-            return ql.sparse_act(self.sparse, self.layout, s, eps, u[0], u[1], u[2], self.compiled)
+            # The rows of s are kept for the update of the transition from s (learn), which comes next.
+            ids = self.sparse.find(ql.row_keys(self.layout, np.ascontiguousarray(s, dtype=np.int64)))
+            self._acted = [*self._acted[-1:], (s, ids)]
+            return ql.sparse_act(self.sparse, self.layout, s, eps, u[0], u[1], u[2], self.compiled, ids)
         return ql.act(self.q, self.layout, s, eps, u[0], u[1], u[2], self.compiled)
 
     def explores(self, tick: int) -> np.ndarray:
@@ -129,6 +134,7 @@ class TabularAgents:
                 self.updated[...] = arrays["updated"]
         else:
             self.sparse.load(arrays)
+            self._acted = []
 
     def reset_tables(self) -> None:
         """All entries back to their initial value (learning.q_init)."""
@@ -138,6 +144,7 @@ class TabularAgents:
                 self.updated[...] = False
         else:
             self.sparse = ql.SparseRows(self.layout.a_max, fill=self.timeline.learning.q_init, compiled=self._force)
+            self._acted = []
 
     def table_shapes(self) -> dict[str, tuple[int, ...]]:
         """Shapes a saved dense table must have (a sparse one has no fixed shape)."""
@@ -183,6 +190,7 @@ class TabularAgents:
             value_term = np.zeros_like(value_term)  # learning.episode_end = "terminal"
         target = ql.td_target(reward_term, value_term, self.timeline.learning.gamma)
         if self.sparse is not None:
-            ql.sparse_update(self.sparse, self.layout, s, a, target, self.timeline.alpha(tick))
+            acted = next((ids for s_acted, ids in self._acted if s_acted is s), None)
+            ql.sparse_update(self.sparse, self.layout, s, a, target, self.timeline.alpha(tick), self.compiled, acted)
         else:
             ql.update(self.q, self.layout, s, a, target, self.timeline.alpha(tick), self.updated, self.compiled)

@@ -59,31 +59,47 @@ def _act(table, row_id, s, offset, n_actions, fill, epsilon, u_explore, u_action
     a = np.empty((b_sz, n), dtype=np.int64)
     v = np.empty((b_sz, n), dtype=np.float32)
     dense = row_id.shape[0] == 0
+    touched = 0.0
     for b in range(b_sz):
+        if b_sz * n > 1:
+            # A run's rows lie anywhere in a big table: first touch each row's cache lines (every 16th
+            # entry) in a loop of independent loads, whose memory fetches overlap, then scan them from
+            # cache; the scans alone would wait for each fetch in turn (2x faster on a 256-node grid).
+            for i in range(n):
+                r = b if dense else row_id[b, i]
+                if r >= 0:
+                    lo = offset[i] + s[b, i] * n_actions[i] if dense else 0
+                    for k in range(lo, lo + n_actions[i], 16):
+                        touched += float(table[r, k])
         for i in range(n):
             n_a = n_actions[i]
             r = b if dense else row_id[b, i]
+            explores = u_explore[b, i] < epsilon
             if r < 0:  # a sparse row never written: all actions tie at the fill
                 best, greedy = fill, min(int(u_tie[b, i] * n_a), n_a - 1)
             else:
                 # Loops, not array expressions: no temporaries when compiled, and about as fast interpreted.
                 lo = offset[i] + s[b, i] * n_a if dense else 0
-                best, n_tied = table[r, lo], 1
+                best, n_tied, greedy = table[r, lo], 1, 0
                 for k in range(lo + 1, lo + n_a):
                     x = table[r, k]
                     if x > best:
-                        best, n_tied = x, 1
+                        best, n_tied, greedy = x, 1, k - lo
                     elif x == best:
                         n_tied += 1
-                pick, greedy = min(int(u_tie[b, i] * n_tied), n_tied - 1), -1
-                for k in range(lo, lo + n_a):
-                    if table[r, k] == best:
-                        if pick == 0:
-                            greedy = k - lo
-                            break
-                        pick -= 1
+                # The pick among ties only matters when the node does not explore; it starts at the first best.
+                if n_tied > 1 and not explores:
+                    pick = min(int(u_tie[b, i] * n_tied), n_tied - 1)
+                    for k in range(lo + greedy, lo + n_a):
+                        if table[r, k] == best:
+                            if pick == 0:
+                                greedy = k - lo
+                                break
+                            pick -= 1
             v[b, i] = best
-            a[b, i] = min(int(u_action[b, i] * n_a), n_a - 1) if u_explore[b, i] < epsilon else greedy
+            a[b, i] = min(int(u_action[b, i] * n_a), n_a - 1) if explores else greedy
+    if touched == 1e300:  # never (float32 entries cannot sum to it): keeps the touching loads from being removed
+        v[0, 0] = np.float32(0.0)
     return a, v
 
 
@@ -373,10 +389,11 @@ def row_keys(layout: TableLayout, s: np.ndarray) -> np.ndarray:
 
 
 def sparse_act(store: SparseRows, layout: TableLayout, s: np.ndarray, epsilon: float, u_explore: np.ndarray,
-               u_action: np.ndarray, u_tie: np.ndarray, compiled: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """act() on sparse rows: the same choices and values as the dense table would give."""
+               u_action: np.ndarray, u_tie: np.ndarray, compiled: bool | None = None,
+               ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """act() on sparse rows: the same choices and values as the dense table would give (`ids`: s's rows, if found)."""
     s = np.ascontiguousarray(s, dtype=np.int64)
-    ids = store.find(row_keys(layout, s))
+    ids = store.find(row_keys(layout, s)) if ids is None else ids
     return _act(store.rows, ids, s, layout.offset, layout.n_actions, store.fill, float(epsilon), u_explore,
                 u_action, u_tie, compiled=compiled_for(s.shape[0], compiled))
 
@@ -388,13 +405,34 @@ def sparse_state_values(store: SparseRows, layout: TableLayout, s: np.ndarray,
     return sparse_act(store, layout, s, 0.0, zeros, zeros, zeros, compiled)[1]
 
 
+@kernel
+def _update_rows(rows, ids, a, target, alpha):
+    """update()'s arithmetic in place on the rows that exist (ids >= 0); the others are left to the caller."""
+    for b in range(ids.shape[0]):
+        for i in range(ids.shape[1]):
+            r = ids[b, i]
+            if r >= 0:
+                rows[r, a[b, i]] = np.float32((1.0 - alpha) * float(rows[r, a[b, i]]) + alpha * target[b, i])
+
+
 def sparse_update(store: SparseRows, layout: TableLayout, s: np.ndarray, a: np.ndarray, target: np.ndarray,
-                  alpha: float) -> None:
-    """update() on sparse rows, with the dense update's arithmetic."""
+                  alpha: float, compiled: bool | None = None, ids: np.ndarray | None = None) -> None:
+    """update() on sparse rows, with the dense update's arithmetic (an unwritten row reads as the fill).
+
+    `ids`: s's rows as found earlier (when acting from s); those absent then are looked up again.
+    """
     keys = row_keys(layout, s)
-    ids = store.find(keys)  # one probe for the read and the write
-    q_sa = np.full(ids.shape, store.fill, dtype=np.float32)  # an unwritten row reads as the fill
-    hit = ids >= 0
-    q_sa[hit] = store.rows[ids[hit], a[hit]]
-    q_sa = q_sa.astype(np.float64)
-    store.write(keys, a, ((1.0 - alpha) * q_sa + alpha * target).astype(np.float32), ids)
+    if ids is None:
+        ids = store.find(keys)  # one probe for the read and the write
+    else:
+        ids = ids.copy()  # a row found stays where it is; one absent then may have been written since
+        absent = ids < 0
+        if absent.any():
+            ids[absent] = store.find(keys[absent])
+    a = np.ascontiguousarray(a, dtype=np.int64)
+    target = np.ascontiguousarray(target, dtype=np.float64)
+    _update_rows(store.rows, ids, a, target, float(alpha), compiled=compiled_for(ids.shape[0], compiled))
+    new = ids < 0
+    if new.any():
+        q_sa = np.float64(store.fill)
+        store.write(keys[new], a[new], ((1.0 - alpha) * q_sa + alpha * target[new]).astype(np.float32), ids[new])

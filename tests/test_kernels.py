@@ -88,10 +88,29 @@ def test_learning_kernels_compiled_equal_interpreted():
     for eps in (0.0, 0.5, 1.0):
         out, jit, _ = both(ql._act, q, ql._NO_ROWS, s, layout.offset, layout.n_actions, np.float32(0), eps, *u)
         assert same(out, jit)
+        # The rule itself, written plainly: V the row's max; explore below eps, else the floor(u*n)-th tie.
+        for bi in range(b):
+            for i in range(3):
+                n_a, lo = layout.n_actions[i], layout.offset[i] + s[bi, i] * layout.n_actions[i]
+                row = q[bi, lo : lo + n_a]
+                ties = np.flatnonzero(row == row.max())
+                want = (min(int(u[1][bi, i] * n_a), n_a - 1) if u[0][bi, i] < eps
+                        else ties[min(int(u[2][bi, i] * ties.size), ties.size - 1)])
+                assert (out[0][bi, i], out[1][bi, i]) == (want, row.max())
     rows = rnd.integers(-1, 1, size=(7, layout.a_max)).astype(np.float32)
     ids = rnd.integers(-1, 7, size=(b, 3))  # -1: a row never written
     out, jit, _ = both(ql._act, rows, ids, s, layout.offset, layout.n_actions, np.float32(-1.5), 0.3, *u)
     assert same(out, jit)
+    # The sparse update in place: each existing row (distinct here) moves toward its target; -1 is left alone.
+    big = rnd.random((b * 3, layout.a_max)).astype(np.float32)
+    ids_u = rnd.permutation(b * 3).reshape(b, 3) - 1  # one -1
+    a_up, target = rnd.integers(0, 3, size=(b, 3)), rnd.random((b, 3))
+    _, _, (c_py, c_jit) = both(ql._update_rows, big, ids_u, a_up, target, 0.1)
+    assert same(c_py[0], c_jit[0])
+    want, hit = big.copy(), ids_u >= 0
+    want[ids_u[hit], a_up[hit]] = ((1.0 - 0.1) * big[ids_u[hit], a_up[hit]].astype(np.float64)
+                                   + 0.1 * target[hit]).astype(np.float32)
+    assert same(c_py[0], want)
     a = rnd.integers(0, 3, size=(b, 3))
     w = rnd.random((b, 3, 3)) * (rnd.random((b, 3, 3)) < 0.6)
     r, v = -rnd.random((b, 3)), rnd.random((b, 3)).astype(np.float32).astype(np.float64)
