@@ -269,6 +269,7 @@ class Role:
         self.who = f"{self.ROLE}/{ident}"
         self._stops = 0  # stops heard from the orchestrator
         self._bye_owed = True  # whether the last stop named this process (its bye not yet heard)
+        self.exit_code: int | None = None  # stop()'s, once the bye is said
         self._init_s = process_age_s()  # imports and the session open: s from launch to here
 
     def usage(self) -> dict[str, float | None]:
@@ -302,14 +303,18 @@ class Role:
                     break
                 except Hold as h:
                     yield from self._recover(h.epoch)
-            code = self.stop()
-            yield from self._until_bye_heard()
-            return code
+            self.exit_code = self.stop()
+            yield from as_steps(self.after_stop())
+            return self.exit_code
         finally:
             self.save_checkpoint()  # also on SIGTERM/SIGINT: nothing learned is lost
 
+    def after_stop(self) -> None | Steps:
+        """After the bye: wait until the orchestrator has heard it (the orchestrator's own lets the others go)."""
+        return self._until_bye_heard()
+
     def _until_bye_heard(self) -> Steps:
-        """After the bye: wait for a stop that no longer names this process; a stop that still does gets it again.
+        """Wait for a stop that no longer names this process; a stop that still does gets the bye again.
 
         Only while the orchestrator is alive, and BYE_HEARD_TIMEOUT_S at most.
         """
@@ -443,13 +448,18 @@ class Role:
 
 def serve(make: Callable[[Service], Role], tc: TransportConfig, rc: RunConfig, role: str, ident: str,
           profile_name: str, stopped_code: int = 0) -> int:
-    """Run one role process: signals, session, role; SIGTERM or Ctrl-C ends it cleanly with `stopped_code`."""
+    """Run one role process: signals, session, role; SIGTERM or Ctrl-C ends it cleanly with `stopped_code`.
+
+    A stop that comes after the role has said bye (while it saves or closes) keeps the role's exit code.
+    """
     install_signal_handlers()
+    the_role: Role | None = None
     try:
         with Service(tc, rc.run_id, role, ident) as svc:
-            return run_profiled(make(svc).run, profile_name)
+            the_role = make(svc)
+            return run_profiled(the_role.run, profile_name)
     except Stop:
-        return stopped_code
+        return stopped_code if the_role is None or the_role.exit_code is None else the_role.exit_code
 
 
 def close_within(close: Callable[[], None], who: str) -> None:
@@ -509,17 +519,20 @@ def serve_group(make: Callable[[Service, str], Role], tc: TransportConfig, rc: R
     inbox: queue.SimpleQueue[Item] = queue.SimpleQueue()
     services = [Service(tc, rc.run_id, role, ident, session=session, inbox=inbox, owner=k)
                 for k, ident in enumerate(idents)]
+    code: int | None = None
     try:
-        for svc in services:
-            svc.__enter__()
-        group = Group(inbox, services, [make(svc, ident) for svc, ident in zip(services, idents, strict=True)])
-        return run_profiled(group.run, profile_name)
-    except Stop:
-        return stopped_code
-    finally:
-        for svc in services:
-            svc.__exit__(None, None, None)
-        close_within(session.close, f"{role} {idents[0]}-{idents[-1]}")
+        try:
+            for svc in services:
+                svc.__enter__()
+            group = Group(inbox, services, [make(svc, ident) for svc, ident in zip(services, idents, strict=True)])
+            code = run_profiled(group.run, profile_name)
+        finally:
+            for svc in services:
+                svc.__exit__(None, None, None)
+            close_within(session.close, f"{role} {idents[0]}-{idents[-1]}")
+        return code
+    except Stop:  # during the run, or while the session closes after it (the run's code stands)
+        return stopped_code if code is None else code
 
 
 class Group:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import replace
@@ -214,6 +215,11 @@ class Node(Role):
             self._linked_at = (tick, linked)
         return self._linked_at[1]
 
+    def _terms_in(self, t: int) -> bool:
+        """Whether every expected neighbour's message of tick t is here (asked on each inbox item while waiting)."""
+        got = self.nb.get(t, {})
+        return all(j in got for j in self._expected(t))
+
     def _expected(self, t: int) -> list[str]:
         """Neighbours whose terms for the update at tick t are awaited: linked, live, joined by then."""
         linked = self._linked(t - 1)
@@ -333,7 +339,7 @@ class Node(Role):
         if a is not None:
             req = spaces.requests(self.views, a, self.compiled)[0]
             self.svc.put(keys.req(self.name), wire.Request(keys.run, t, self.name, lines=self.lines,
-                                                           requests=tuple(int(x) for x in req)))
+                                                           requests=tuple(req.tolist())))
         v_next = float(v[0, 0])
         if not math.isfinite(v_next):  # cannot happen with range-checked inputs; never let one spread
             raise RunError(f"node {self.name}: its table holds a non-finite value at tick {t}; "
@@ -393,7 +399,7 @@ class Node(Role):
         """Update Q[x_{t-1}, a_{t-1}] once the neighbour terms of tick t are here (or time out)."""
         if self.need_r or self.need_v:
             # Exact recovery never updates with a term missing: a neighbour that is gone is waited for.
-            complete = yield from self.wait_steps(lambda: all(j in self.nb.get(t, {}) for j in self._expected(t)),
+            complete = yield from self.wait_steps(functools.partial(self._terms_in, t),
                                                   self.rc.give_up_s if self.exact else self.rc.tick_timeout_s)
             if not complete and self.exact and not self.stopped:
                 raise RunError(f"node {self.name}: no value of tick {t} from "

@@ -62,6 +62,7 @@ class Orchestrator(Role):
         self.ready: dict[str, str] = {}  # "role/id" -> instance
         self.byes: dict[str, dict] = {}
         self.waiting: dict[str, list[str]] = {}  # "role/id" -> the peers it last said it waits to see
+        self._saved_last = False  # the checkpoint of the finished run is written
         self.plant_bye_tick: int | None = None  # the tick the plant had reached when it said bye
         self.granted = 0
         self.costs = np.full(self.timeline.total, np.nan)
@@ -78,8 +79,8 @@ class Orchestrator(Role):
 
     # ---- checkpoints -----------------------------------------------------------------------------
     def save_checkpoint(self) -> None:
-        """Write the costs gathered so far and the grant (nothing before the ticks start)."""
-        if self.taking_costs or self.done:
+        """Write the costs gathered so far and the grant (nothing before the ticks start, nothing new after the end)."""
+        if (self.taking_costs or self.done) and not self._saved_last:
             self.ckpt.save({"costs": self.costs}, granted=self.granted)
 
     def _restore(self) -> bool:
@@ -343,20 +344,31 @@ class Orchestrator(Role):
                   f"eval avg cost {rec.eval_avg_cost}, wrote {path}", file=sys.stderr)
         return 0
 
+    def after_stop(self) -> None:
+        """Save the costs, then let the others go with a stop that names none.
+
+        Not before: under `docker-compose up --abort-on-container-exit` the first process to end stops
+        the rest, and by then the summary and the checkpoint must be written.
+        """
+        self.save_checkpoint()
+        self._saved_last = True
+        self._ctl("stop", self.timeline.total, expected=())
+
     def _collect_byes(self, total: int) -> None:
-        """Stop every process, naming those whose bye is missing, until each has said it (then a last stop).
+        """Stop every process, naming those whose bye is missing, until each has said it.
 
         The stop goes again every BYE_AGAIN_S, and a process it names says bye again; bounded by the bye
-        timeout, or by BYE_GONE_S once every process still owing is gone.
+        timeout, or by BYE_GONE_S once every process still owing is gone. The stop that names none, which
+        lets them go, comes after the summary (stop()).
         """
         deadline = time.monotonic() + BYE_TIMEOUT_S + BYE_PER_PROCESS_S * len(self.need)
         gone_since: float | None = None
         while True:
             owed = tuple(sorted(self.need.difference(self.byes)))
-            self._ctl("stop", total, expected=owed)
             now = time.monotonic()
             if not owed or now > deadline:
                 return
+            self._ctl("stop", total, expected=owed)
             if any(self.svc.members.alive(w) for w in owed):
                 gone_since = None
             elif now - (gone_since := gone_since or now) > BYE_GONE_S:

@@ -108,13 +108,18 @@ class Grid:
 
     def node_index(self, name: str) -> int:
         """Distributor index of a distributor name; GridError if it is none."""
-        if name not in self.distributors:
+        i = self._distributor_index.get(name)
+        if i is None:
             raise GridError(
                 f"{self.source}: no distributor {name!r}; choose one of {', '.join(self.distributors)}"
             )
-        return self.distributors.index(name)
+        return i
 
     # ---- derived index arrays (computed once per Grid) ----------------------------------------
+    @cached_property
+    def _distributor_index(self) -> dict[str, int]:
+        return {name: i for i, name in enumerate(self.distributors)}
+
     @cached_property
     def line_kind(self) -> np.ndarray:
         """(L,) LineKind value of each line."""

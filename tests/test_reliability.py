@@ -267,7 +267,7 @@ def test_a_process_says_bye_again_until_a_stop_no_longer_names_it(monkeypatch):
 
 
 def test_the_orchestrator_stops_again_naming_whoever_still_owes_a_bye(tmp_path, monkeypatch):
-    """Each stop names the processes whose bye is missing; the last, once all are in, names none."""
+    """Each stop names the processes whose bye is missing, until all are in (the last one follows the summary)."""
     rc = run_config()
     orch = Orchestrator(offline("orchestrator", "orchestrator", rc), rc, tmp_path, progress=False)
     stops: list[tuple[str, ...]] = []
@@ -287,8 +287,7 @@ def test_the_orchestrator_stops_again_naming_whoever_still_owes_a_bye(tmp_path, 
     finally:
         orch.events.close()
     everyone = tuple(sorted(orch.need))
-    assert stops == [("stop", everyone), ("stop", ("node/D2", "node/D3")), ("stop", ("node/D2", "node/D3")),
-                     ("stop", ())]
+    assert stops == [("stop", everyone), ("stop", ("node/D2", "node/D3")), ("stop", ("node/D2", "node/D3"))]
 
 
 def test_a_start_that_times_out_says_how_far_each_missing_process_got(tmp_path):
