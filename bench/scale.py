@@ -82,6 +82,8 @@ def distributed_point(grid: Path, topology: str, per_process: int, ticks: int, o
     g = load_grid(grid)
     groups = node_groups(list(g.distributors), per_process)
     run = out / f"up-{g.n_dist}-{topology}-{per_process}"
+    for stale in ("events.jsonl", "summary.json", "pids.json"):  # an earlier run's, read below before dvf up's own
+        (run / stale).unlink(missing_ok=True)
     t0 = time.time()
     p = subprocess.Popen([sys.executable, "-m", "apps.cli", "up", "--grid", str(grid), "--learn-steps", str(ticks),
                           "--eval-steps", "0", "--topology", topology, "--nodes-per-process", str(per_process),
