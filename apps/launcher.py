@@ -204,13 +204,7 @@ def members_of(row: dict) -> set[str]:
 
 def last_event(path: Path, event: str) -> dict | None:
     """The last record of `event` in the end of an events.jsonl (None if none or unreadable)."""
-    try:
-        with path.open("rb") as f:
-            f.seek(max(0, f.seek(0, os.SEEK_END) - 262144))
-            lines = f.read().decode(errors="replace").splitlines()
-    except OSError:
-        return None
-    for line in reversed(lines):
+    for line in reversed(tail_lines(path, 262144)):
         if f'"{event}"' in line:
             try:
                 rec = json.loads(line)
@@ -221,14 +215,19 @@ def last_event(path: Path, event: str) -> dict | None:
     return None
 
 
-def last_line(path: Path) -> str:
-    """The last non-empty line of a log (what a failed process said last)."""
+def tail_lines(path: Path, n_bytes: int) -> list[str]:
+    """The lines of a file's last n_bytes (none if it cannot be read)."""
     try:
         with path.open("rb") as f:
-            f.seek(max(0, f.seek(0, os.SEEK_END) - 4096))
-            lines = [x for x in f.read().decode(errors="replace").splitlines() if x.strip()]
+            f.seek(max(0, f.seek(0, os.SEEK_END) - n_bytes))
+            return f.read().decode(errors="replace").splitlines()
     except OSError:
-        lines = []
+        return []
+
+
+def last_line(path: Path) -> str:
+    """The last non-empty line of a log (what a failed process said last)."""
+    lines = [x for x in tail_lines(path, 4096) if x.strip()]
     return lines[-1].strip() if lines else f"(nothing in {path})"
 
 

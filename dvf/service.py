@@ -310,13 +310,10 @@ class Role:
             self.save_checkpoint()  # also on SIGTERM/SIGINT: nothing learned is lost
 
     def after_stop(self) -> None | Steps:
-        """After the bye: wait until the orchestrator has heard it (the orchestrator's own lets the others go)."""
-        return self._until_bye_heard()
+        """After the bye: wait for a stop that no longer names this process; one that still does gets the bye again.
 
-    def _until_bye_heard(self) -> Steps:
-        """Wait for a stop that no longer names this process; a stop that still does gets the bye again.
-
-        Only while the orchestrator is alive, and BYE_HEARD_TIMEOUT_S at most.
+        Only while the orchestrator is alive, and BYE_HEARD_TIMEOUT_S at most (the orchestrator's own
+        after_stop sends the stop that lets the others go).
         """
         deadline, seen, last_bye = time.monotonic() + BYE_HEARD_TIMEOUT_S, self._stops, time.monotonic()
         while time.monotonic() < deadline and self.svc.members.alive("orchestrator/orchestrator"):

@@ -108,7 +108,7 @@ class Grid:
 
     def node_index(self, name: str) -> int:
         """Distributor index of a distributor name; GridError if it is none."""
-        i = self._distributor_index.get(name)
+        i = self.distributor_index.get(name)
         if i is None:
             raise GridError(
                 f"{self.source}: no distributor {name!r}; choose one of {', '.join(self.distributors)}"
@@ -117,7 +117,8 @@ class Grid:
 
     # ---- derived index arrays (computed once per Grid) ----------------------------------------
     @cached_property
-    def _distributor_index(self) -> dict[str, int]:
+    def distributor_index(self) -> dict[str, int]:
+        """Distributor name -> index (for lookups of untrusted names: .get, no error)."""
         return {name: i for i, name in enumerate(self.distributors)}
 
     @cached_property

@@ -80,7 +80,7 @@ class Plant(Role):
         self.topology_ticks = set(topology.changes(self.sim.outages))
         lv = self.sim.views
         self.names = self.grid.distributors
-        self.index = {n: i for i, n in enumerate(self.names)}
+        self.index = self.grid.distributor_index
         self.node_views = [np.flatnonzero(lv.owner == i) for i in range(self.grid.n_dist)]
         self.node_lines = [tuple(self.grid.line_ids[li] for li in lv.line[v]) for v in self.node_views]
         self.view_line_ids = [int(self.grid.line_ids[li]) for li in lv.line]
