@@ -54,6 +54,10 @@ class Item(NamedTuple):
     payload: bytes
     delete: bool
     owner: int = 0
+    msg: wire.Msg | None = None  # already decoded: a message between the services of a group (Hub)
+
+
+SHARED = -1  # an item's owner when it is a sample of a group's shared subscription (its tag is the key)
 
 
 @defers_signals
@@ -68,6 +72,52 @@ def _on_token(q: queue.SimpleQueue[Item], tag: str, owner: int, s: zenoh.Sample)
     q.put(Item(tag, str(s.key_expr), b"", s.kind == zenoh.SampleKind.DELETE, owner))
 
 
+class Hub:
+    """The subscriptions of a group's services on their one session (serve_group).
+
+    One zenoh subscriber per key, however many services route it, so a sample crosses into Python
+    and is decoded once (Group.run hands it to each). It hears remote publishers only: what a
+    service of the group puts on a key that another routes goes to that one in-process, already
+    decoded (Service.put), as zenoh would have delivered it, and still goes out on the wire.
+    """
+
+    def __init__(self, session: zenoh.Session, inbox: queue.SimpleQueue[Item]) -> None:
+        self.session, self.inbox = session, inbox
+        self.targets: dict[str, list[tuple[int, str]]] = {}  # key -> (owner, tag) of each service routing it
+        self._local: dict[str, list[tuple[int, str]]] = {}  # put key -> the targets whose keys it matches
+        self._entities: list = []
+
+    def subscribe(self, key: str, tag: str, owner: int) -> None:
+        """Deliver samples on `key` to service `owner` under `tag` (declaring the key's subscriber once)."""
+        targets = self.targets.get(key)
+        if targets is None:
+            targets = self.targets[key] = []
+            cb = functools.partial(_on_sample, self.inbox, key, SHARED)
+            self._entities.append(self.session.declare_subscriber(
+                key, zenoh.handlers.Callback(cb, indirect=False), allowed_origin=zenoh.Locality.REMOTE))
+        targets.append((owner, tag))
+        self._local.clear()
+
+    def deliver_local(self, key: str, msg: wire.Msg) -> None:
+        """Hand a message a service of the group put on `key` to every service that routes a matching key."""
+        targets = self._local.get(key)
+        if targets is None:
+            put = zenoh.KeyExpr(key)
+            targets = self._local[key] = [t for k, ts in self.targets.items() if zenoh.KeyExpr(k).intersects(put)
+                                          for t in ts]
+        for owner, tag in targets:
+            self.inbox.put(Item(tag, key, b"", False, owner, msg))
+
+    def close(self) -> None:
+        """Undeclare the subscribers (before the session closes)."""
+        for e in reversed(self._entities):
+            try:
+                e.undeclare()
+            except Exception:  # noqa: BLE001,S110 - best effort on the way out
+                pass
+        self._entities.clear()
+
+
 class Service:
     """A process's Zenoh edge: subscriptions feed one queue read by the main thread only.
 
@@ -77,7 +127,7 @@ class Service:
     """
 
     def __init__(self, tc: TransportConfig, run: str, role: str, ident: str, session: zenoh.Session | None = None,
-                 inbox: queue.SimpleQueue[Item] | None = None, owner: int = 0) -> None:
+                 inbox: queue.SimpleQueue[Item] | None = None, owner: int = 0, hub: Hub | None = None) -> None:
         self.keys = wire.Keys(run)
         self.role, self.ident = role, ident
         # Start time first, so that of two instances of one process the older sorts first.
@@ -87,6 +137,7 @@ class Service:
         self._shared = session  # a session the services of a group share; serve_group closes it
         self._q: queue.SimpleQueue[Item] = queue.SimpleQueue() if inbox is None else inbox
         self.owner = owner  # this service's mark on the items of a shared inbox
+        self.hub = hub  # a group's shared subscriptions, or None for a process of its own
         self._entities: list = []
         self._pubs: dict[str, zenoh.Publisher] = {}
         self.bad: Counter[str] = Counter()  # dropped messages by reason
@@ -119,6 +170,9 @@ class Service:
     # ---- receiving ---------------------------------------------------------------------------
     def subscribe(self, key: str, tag: str) -> None:
         """Deliver samples on `key` to the inbox under `tag`."""
+        if self.hub is not None:
+            self.hub.subscribe(key, tag, self.owner)
+            return
         cb = functools.partial(_on_sample, self._q, tag, self.owner)
         # indirect=False: run on zenoh's own thread (no extra Python thread and wake-up per sample);
         # safe because the callback only enqueues.
@@ -145,6 +199,11 @@ class Service:
 
     def decode(self, item: Item, kind: type[wire.Msg] | None = None) -> wire.Msg | None:
         """The message of an item, or None (counted in `bad`) if it breaks the contract."""
+        if item.msg is not None:
+            if kind is None or type(item.msg) is kind:
+                return item.msg
+            self.bad["wrong-kind"] += 1
+            return None
         try:
             return wire.decode(item.payload, self.keys.run, kind)
         except wire.WireError as e:
@@ -187,6 +246,10 @@ class Service:
         self._on_member = on_change
         self.watch_liveliness(self.keys.alive_all)
 
+    def route_kind(self, tag: str) -> type[wire.Msg]:
+        """The message kind routed under `tag`."""
+        return self._routes[tag][0]
+
     def dispatch(self, item: Item) -> None:
         """Hand one inbox item to its route, or to the membership."""
         if item.tag == "alive":
@@ -223,8 +286,10 @@ class Service:
         return pub
 
     def put(self, key: str, msg: wire.Msg) -> None:
-        """Publish a message on a key."""
+        """Publish a message on a key (and, in a group, hand it to the services of the group that route it)."""
         self.publisher(key).put(wire.encode(msg))
+        if self.hub is not None:
+            self.hub.deliver_local(key, msg)
 
     def log(self, tick: int, event: str, **data) -> None:
         """Publish an event on this process's log key (the orchestrator records it)."""
@@ -412,12 +477,12 @@ class Role:
         """Handle messages until ready() holds, the role is stopped or `timeout_s` pass; returns ready()."""
         return drive(self.wait_steps(ready, timeout_s), self.svc)
 
-    def wait_steps(self, ready: Callable[[], bool], timeout_s: float) -> Steps:
-        """wait() as steps (a role run in a group never blocks its thread)."""
+    def wait_steps(self, ready: Callable[[], bool], timeout_s: float, stoppable: bool = True) -> Steps:
+        """wait() as steps (a role in a group never blocks its thread); `stoppable` False: a stop does not end it."""
         deadline = time.monotonic() + timeout_s
         while not ready():
             left = deadline - time.monotonic()
-            if self.stopped or left <= 0:
+            if (self.stopped and stoppable) or left <= 0:
                 return False
             yield min(left, 0.5)
         return True
@@ -504,9 +569,9 @@ def serve_group(make: Callable[[Service, str], Role], tc: TransportConfig, rc: R
     """Run several roles in one process and one thread, on one shared session (`dvf node --id D1,D2`).
 
     Each role has its own service (routes, token, log, counters) as if alone in its process, so the
-    wire sees the same messages; the services share one inbox, and each item resumes only the role
-    whose service subscribed. The first error, SIGTERM or Ctrl-C stops them all; each saves its
-    checkpoint on the way out.
+    wire sees the same messages; the services share one inbox and one subscriber per key (Hub), and
+    each item resumes only the roles whose services routed it. The first error, SIGTERM or Ctrl-C
+    stops them all; each saves its checkpoint on the way out.
     """
     install_signal_handlers()
     try:
@@ -514,18 +579,21 @@ def serve_group(make: Callable[[Service, str], Role], tc: TransportConfig, rc: R
     except Stop:
         return stopped_code
     inbox: queue.SimpleQueue[Item] = queue.SimpleQueue()
-    services = [Service(tc, rc.run_id, role, ident, session=session, inbox=inbox, owner=k)
+    hub = Hub(session, inbox)
+    services = [Service(tc, rc.run_id, role, ident, session=session, inbox=inbox, owner=k, hub=hub)
                 for k, ident in enumerate(idents)]
     code: int | None = None
     try:
         try:
             for svc in services:
                 svc.__enter__()
-            group = Group(inbox, services, [make(svc, ident) for svc, ident in zip(services, idents, strict=True)])
+            group = Group(inbox, services, [make(svc, ident) for svc, ident in zip(services, idents, strict=True)],
+                          hub)
             code = run_profiled(group.run, profile_name)
         finally:
             for svc in services:
                 svc.__exit__(None, None, None)
+            hub.close()
             close_within(session.close, f"{role} {idents[0]}-{idents[-1]}")
         return code
     except Stop:  # during the run, or while the session closes after it (the run's code stands)
@@ -535,8 +603,9 @@ def serve_group(make: Callable[[Service, str], Role], tc: TransportConfig, rc: R
 class Group:
     """Roles whose steps take turns in one thread, resumed by their own inbox items or their timeouts."""
 
-    def __init__(self, inbox: queue.SimpleQueue[Item], services: list[Service], roles: list[Role]) -> None:
-        self.inbox, self.services, self.roles = inbox, services, roles
+    def __init__(self, inbox: queue.SimpleQueue[Item], services: list[Service], roles: list[Role],
+                 hub: Hub | None = None) -> None:
+        self.inbox, self.services, self.roles, self.hub = inbox, services, roles, hub
         self.steps: dict[int, Steps] = {}
         self.due: dict[int, float] = {}  # role -> monotonic time its current wait ends
         self._heap: list[tuple[float, int]] = []  # (time, role) of every wait; stale where due differs
@@ -554,13 +623,12 @@ class Group:
                     break
                 self.services[0].beat()
                 item = self._get(self._next_due() - time.monotonic())
-                if item is not None and item.owner in self.steps:
-                    try:
-                        self.services[item.owner].dispatch(item)
-                    except BaseException as e:  # noqa: BLE001 - handed to that role's steps
-                        self._advance(item.owner, e)
-                    else:
-                        self._advance(item.owner, None)
+                if item is None:
+                    continue
+                if item.owner == SHARED:
+                    self._fan_out(item)
+                elif item.owner in self.steps:
+                    self._dispatch(item)
         except Stop as e:
             self._end_all(e)
         errors = [e for e in self.results.values() if isinstance(e, BaseException) and not isinstance(e, Stop)]
@@ -568,6 +636,34 @@ class Group:
             raise errors[0]
         stopped = any(isinstance(e, Stop) for e in self.results.values())
         return 0 if stopped else max((c for c in self.results.values() if isinstance(c, int)), default=0)
+
+    def _dispatch(self, item: Item) -> None:
+        """Hand an item to its owner's service, then resume that role (with what the handler raised, if it did)."""
+        try:
+            self.services[item.owner].dispatch(item)
+        except BaseException as e:  # noqa: BLE001 - handed to that role's steps
+            self._advance(item.owner, e)
+        else:
+            self._advance(item.owner, None)
+
+    def _fan_out(self, item: Item) -> None:
+        """A sample of a shared subscription, decoded once, to each role whose service routes its key."""
+        decoded: dict[type[wire.Msg], wire.Msg | wire.WireError] = {}
+        for owner, tag in self.hub.targets.get(item.tag, ()):
+            if owner not in self.steps:
+                continue
+            svc = self.services[owner]
+            kind = svc.route_kind(tag)
+            if kind not in decoded:
+                try:
+                    decoded[kind] = wire.decode(item.payload, svc.keys.run, kind)
+                except wire.WireError as e:
+                    decoded[kind] = e
+            m = decoded[kind]
+            if isinstance(m, wire.WireError):
+                svc.bad[m.reason] += 1  # as if each had its own copy, as it would in a process of its own
+            else:
+                self._dispatch(Item(tag, item.key, b"", False, owner, m))
 
     def _expire(self) -> None:
         """Resume every role whose wait has run out."""

@@ -13,6 +13,7 @@ from dvf import wire
 from dvf.config import RunConfig
 from dvf.membership import Change
 from dvf.service import HELLO_EVERY_S, Role, RunError, Service, Steps, serve, serve_group
+from dvf.signals import Stop, install_signal_handlers
 from dvf.ticks import Timeline, act_and_value
 from dvf.transport import TransportConfig
 from node_agent import qlearning as ql
@@ -357,7 +358,7 @@ class Node(Role):
             t = o.tick
             s_act, a, v_next = self._act(o)
             if self.s_prev is not None and self.timeline.learns(t - 1) and o.reward is not None:
-                yield from self._learn(t, o.reward, v_next)
+                yield from self._learn(t, o.reward, v_next, o.final)
             for inbox in (self.obs, self.nb, self.grw):
                 for k in [k for k in inbox if k <= t]:
                     del inbox[k]
@@ -395,12 +396,17 @@ class Node(Role):
             cols = np.array([self.i])
         return cols, np.ascontiguousarray(w[cols][None, None, :])
 
-    def _learn(self, t: int, r_own: float, v_own: float) -> Steps:
-        """Update Q[x_{t-1}, a_{t-1}] once the neighbour terms of tick t are here (or time out)."""
+    def _learn(self, t: int, r_own: float, v_own: float, final: bool = False) -> Steps:
+        """Update Q[x_{t-1}, a_{t-1}] once the neighbour terms of tick t are here (or time out).
+
+        The orchestrator's stop at the end of the run may come before the last tick's terms (they are
+        on their way): the last update still waits for them, as the engine has them.
+        """
         if self.need_r or self.need_v:
             # Exact recovery never updates with a term missing: a neighbour that is gone is waited for.
             complete = yield from self.wait_steps(functools.partial(self._terms_in, t),
-                                                  self.rc.give_up_s if self.exact else self.rc.tick_timeout_s)
+                                                  self.rc.give_up_s if self.exact else self.rc.tick_timeout_s,
+                                                  stoppable=not final)
             if not complete and self.exact and not self.stopped:
                 raise RunError(f"node {self.name}: no value of tick {t} from "
                                f"{', '.join(j for j in self._expected(t) if j not in self.nb.get(t, {}))} "
@@ -434,9 +440,16 @@ def main(tc: TransportConfig, rc: RunConfig, names: list[str]) -> int:
 
     A lone node runs its kernels interpreted (numba's load would double its start-up and memory); a
     group runs them compiled, which loads numba once for all its nodes and costs each a fraction.
+    It loads them before it is seen: on a busy machine that takes seconds, which the first tick
+    would otherwise wait for, until the plant gave up on the group's requests.
     """
     if len(names) == 1:
         return serve(lambda svc: Node(svc, rc, names[0]), tc, rc, "node", names[0], f"node-{names[0]}")
+    install_signal_handlers()
+    try:
+        warm_kernels()
+    except Stop:
+        return 0
     return serve_group(lambda svc, name: Node(svc, rc, name, compiled=True), tc, rc, "node", names,
                        f"node-{names[0]}-{names[-1]}")
 

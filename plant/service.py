@@ -290,8 +290,6 @@ class Plant(Role):
         self.sim.apply(req, t)
         r = self.sim.rewards
         self.costs.add(t, float(self.sim.cost[0]), tuple(sorted(set(self.names) - set(self.reqs))))
-        if len(self.costs.pending) >= COST_BATCH or self.timeline.is_final(t + 1):
-            self.costs.flush()
         s_next, v_bus, level = self.sim.node_states[0], self.sim.v_bus[0], self.sim.level[0]
         s_act = None
         if self.timeline.resets_after(t):
@@ -299,6 +297,10 @@ class Plant(Role):
             s_act = self.sim.node_states[0]
         self._publish(t + 1, s_next, s_act, r, v_bus, level)
         self.stamps[t + 1] = time.perf_counter()
+        # After the observations: the last cost ends the run (the orchestrator's stop), and a node that
+        # heard the stop before its last observation would miss the last update.
+        if len(self.costs.pending) >= COST_BATCH or self.timeline.is_final(t + 1):
+            self.costs.flush()
 
     def ticks(self) -> None:
         """Every tick from the start (or the checkpoint) to the end of the run."""

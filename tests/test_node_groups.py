@@ -4,6 +4,7 @@ wire, the same learning as the engine bit for bit, and a group that is stopped, 
 from __future__ import annotations
 
 import os
+import queue
 import signal
 import subprocess
 import threading
@@ -12,9 +13,10 @@ import time
 import pytest
 
 from apps.launcher import AUTO_NODES_PER_PROCESS, MESH_MAX_DISTRIBUTORS, node_groups
-from dvf.service import Service
+from dvf import wire
+from dvf.service import SHARED, Group, Hub, Service
 from dvf.signals import Stop, install_signal_handlers
-from dvf.transport import TransportConfig, free_tcp_endpoint
+from dvf.transport import TransportConfig, free_tcp_endpoint, open_session
 from tests.helpers import (
     DVF,
     ROOT,
@@ -123,6 +125,60 @@ def test_a_signal_during_a_local_delivery_is_not_lost():
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+
+
+def _idle():
+    while True:
+        yield 1.0
+
+
+@pytest.mark.timeout(60)
+def test_a_group_hears_each_key_once_and_hands_its_own_messages_over_in_process():
+    ep, keys = free_tcp_endpoint(), wire.Keys("hub")
+    with Service(TransportConfig(listen=(ep,)), "hub", "node", "X") as outside:
+        outside.subscribe(keys.nb("A"), "nb")  # what the group puts on the wire
+        outside.watch_members()
+        session, inbox = open_session(TransportConfig(connect=(ep,))), queue.SimpleQueue()
+        hub = Hub(session, inbox)
+        try:
+            got: dict[int, list] = {0: [], 1: []}
+            a, b = (Service(TransportConfig(), "hub", "node", n, session=session, inbox=inbox, owner=k, hub=hub)
+                    for k, n in enumerate("AB"))
+            for svc in (a, b):
+                svc.__enter__()
+            a.route(keys.nb("X"), wire.Neighbour, "@key", lambda m, k: got[0].append(m))
+            b_got = lambda m, k: got[1].append(m)  # noqa: E731
+            b.route(keys.nb("X"), wire.Neighbour, "@key", b_got)  # the same key again
+            b.route(keys.nb("A"), wire.Neighbour, "@key", b_got)  # a key of the group
+            a.announce()
+            assert wait_until(lambda: outside.pump(0.01) or outside.members.alive("node/A"), 20), "never linked"
+            group = Group(inbox, [a, b], [], hub)
+            group.steps = {0: _idle(), 1: _idle()}
+            for g in group.steps.values():
+                next(g)
+
+            outside.put(keys.nb("X"), wire.Neighbour("hub", 3, "X", value=1.5, reward=None))
+            item = inbox.get(timeout=10)
+            assert item.owner == SHARED and inbox.empty()  # one sample for both services
+            group._fan_out(item)
+            assert [m.value for m in got[0]] == [1.5] and [m.value for m in got[1]] == [1.5]
+
+            a.put(keys.nb("A"), wire.Neighbour("hub", 4, "A", value=2.5, reward=0.5))
+            item = inbox.get_nowait()  # handed over at once; zenoh delivers no copy to its own session
+            assert inbox.empty() and item.owner == 1 and item.msg is not None
+            group._dispatch(item)
+            assert [m.value for m in got[1]] == [1.5, 2.5]
+            heard = outside.get(10)  # and it went out on the wire too
+            assert heard is not None and wire.decode(heard.payload).value == 2.5
+
+            outside.publisher(keys.nb("X")).put(b"junk")  # untrusted: counted by each service that routes it
+            group._fan_out(inbox.get(timeout=10))
+            assert a.bad["garbage"] == 1 and b.bad["garbage"] == 1 and len(got[0]) == 1
+        finally:
+            for svc in (a, b):
+                svc.__exit__(None, None, None)
+            hub.close()
+            session.close()
 
 
 @pytest.mark.parametrize(("ids", "says"), [("D1,D1", "give distinct distributor ids"), ("D1,D9", "no distributor 'D9'"),

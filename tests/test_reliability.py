@@ -30,6 +30,7 @@ from node_agent.service import Node
 from orchestrator.service import Orchestrator, OrchestratorError
 from plant import spaces
 from plant.grid import GridError, grid_from_dict, load_grid
+from plant.service import Plant
 from tests.helpers import (
     CHAIN3,
     DVF,
@@ -655,3 +656,44 @@ def test_the_default_start_timeout_grows_with_the_grid_and_a_given_one_is_kept()
     assert rc("B").start_timeout_s == 60.0 + 0.5 * (4 + 2)
     assert rc("case33bw").start_timeout_s == 60.0 + 0.5 * (32 + 2)
     assert rc("B", "--start-timeout", "7").start_timeout_s == 7.0
+
+
+def test_the_plant_sends_the_last_cost_only_after_the_last_observations():
+    """The last cost ends the run: a node must have its last observation (and its last update) before the stop."""
+    rc = run_config()
+    plant = Plant(offline("plant", "plant", rc), rc)
+    sent: list[str] = []
+    plant.svc.put = lambda key, msg: sent.append(key)
+    plant.sim.reset(0)
+    last = plant.timeline.total - 1
+    plant.costs.t0 = last
+    plant._step(last)
+    assert sent[-1] == plant.keys.cost
+    assert sorted(sent[:-1]) == sorted(plant.keys.obs(n) for n in plant.names)
+
+
+def test_a_stop_before_the_last_terms_does_not_cut_the_last_update_short(tmp_path):
+    """The orchestrator's stop may overtake the neighbours' last values: the last update waits for them."""
+    rc = run_config(tick_timeout_s=30.0)
+    node = Node(offline("node", "D0", rc), rc, "D0")
+    node.member_from = dict.fromkeys(node.neighbours, 0)
+    node.s_prev, node.a_prev = np.zeros((1, 1), np.int64), np.zeros((1, 1), np.int64)
+    t = node.timeline.total
+    steps = node._learn(t, 1.0, 2.0, final=True)
+    assert next(steps) > 0  # waiting for the neighbours' terms
+    node._on_ctl(wire.Control(rc.run_id, t, "orchestrator", cmd="stop", until=t, expected=()), "")
+    assert node.stopped and steps.send(None) > 0  # still waiting, though stopped
+    for j in node.neighbours:
+        node.nb.setdefault(t, {})[j] = wire.Neighbour(rc.run_id, t, j, value=0.5, reward=0.25)
+    with pytest.raises(StopIteration):
+        steps.send(None)
+    assert node.updates == 1 and node.partial_ticks == 0
+
+    early = Node(offline("node", "D1", rc), rc, "D1")  # a stop mid-run still ends a wait for terms at once
+    early.member_from = dict.fromkeys(early.neighbours, 0)
+    early.s_prev, early.a_prev = node.s_prev, node.a_prev
+    early.svc.put = lambda key, msg: None  # its timeout event
+    early.stopped = True
+    with pytest.raises(StopIteration):
+        next(early._learn(5, 1.0, 2.0))
+    assert early.partial_ticks == 1
