@@ -25,7 +25,10 @@ test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not distributed and not slow"
 
 # The tests marked slow (docker-compose grids, large grids, namespaces: about 8 min, plus zenohd's first build); CI runs them after `make test`.
+# The images are built first, so that a slow machine's first build (debootstrap, zenohd with cargo) counts
+# against no test's timeout; a build that fails is reported by tests/test_docker.py, which tries again.
 test-slow: $(STAMP)
+	-PY=$(BIN)/python timeout 2400 bash deploy/build-images.sh
 	$(BIN)/python -m pytest -q -m slow
 
 table: $(STAMP)

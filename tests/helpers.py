@@ -187,7 +187,7 @@ def alive(pid: int) -> bool:
     # a zombie still answers kill(0); read its state
     try:
         return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
-    except FileNotFoundError:
+    except (FileNotFoundError, ProcessLookupError):  # gone between the two looks (/proc then says ESRCH)
         return False
 
 
