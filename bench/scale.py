@@ -63,15 +63,17 @@ def engine_point(grid: str, batch: int, ticks: int) -> dict:
             "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
-def rss_mib(pid: int) -> float | None:
-    """Resident memory of a process now, MiB (None if it is gone)."""
+def memory_mib(pid: int) -> tuple[float, float] | None:
+    """(RSS, PSS) of a process now, MiB (None if it is gone).
+
+    PSS splits each shared page among the processes that map it: numba's LLVM library (about 110 MiB,
+    read-only, mapped by every group and the plant) counts once across them, as it is in memory once.
+    """
     try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
+        fields = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines()[1:])
+        return int(fields["Rss"].split()[0]) / 1024, int(fields["Pss"].split()[0]) / 1024
+    except (OSError, KeyError, ValueError):
         return None
-    return None
 
 
 def distributed_point(grid: Path, topology: str, per_process: int, ticks: int, out: Path) -> dict:
@@ -101,7 +103,7 @@ def distributed_point(grid: Path, topology: str, per_process: int, ticks: int, o
         if first is not None and not rss and (run / "pids.json").exists():
             time.sleep(1.0)  # mid-run
             rows = json.loads((run / "pids.json").read_text())
-            rss = [(r["role"], rss_mib(r["pid"])) for r in rows]
+            rss = [(r["role"], memory_mib(r["pid"])) for r in rows]
         time.sleep(0.2)
     if p.poll() is None:
         p.kill()
@@ -109,14 +111,17 @@ def distributed_point(grid: Path, topology: str, per_process: int, ticks: int, o
     if p.returncode != 0:
         raise SystemExit(f"dvf up of {grid} ({topology}) failed: {err.strip().splitlines()[-1:]}")
     summary = json.loads((run / "summary.json").read_text())
-    nodes = [m for role, m in rss if role == "node" and m is not None]
+    nodes = [m[0] for role, m in rss if role == "node" and m is not None]
+    pss = [m[1] for role, m in rss if role == "node" and m is not None]
+    plant_mem = next((m for role, m in rss if role == "plant"), None)
     degree_sum = sum(len(x) for x in g.neighbours)
     return {"n": g.n_dist, "topology": topology, "layout": f"{max(len(x) for x in groups)} per process",
-            "node_processes": len(groups), "mib_per_distributor": sum(nodes) / g.n_dist if nodes else None,
+            "node_processes": len(groups), "mib_per_distributor": sum(pss) / g.n_dist if pss else None,
             "startup_s": first, "ticks_per_s": summary["ticks_per_second"],
             "p50_us": summary["tick_us"]["p50"], "p99_us": summary["tick_us"]["p99"],
             "node_rss_mib_max": max(nodes) if nodes else None, "node_rss_mib_median": float(np.median(nodes))
-            if nodes else None, "plant_rss_mib": next((m for role, m in rss if role == "plant"), None),
+            if nodes else None, "node_pss_mib_max": max(pss) if pss else None,
+            "plant_rss_mib": None if plant_mem is None else plant_mem[0],
             # per tick: an obs to each node, a request and a value from each node; deliveries count each
             # neighbour that receives a value
             "messages_per_tick": 3 * g.n_dist, "deliveries_per_tick": 2 * g.n_dist + degree_sum}
@@ -205,8 +210,9 @@ def main() -> int:
                 print(f"dvf up  {d['n']:>4} distributors, {topo:>6}, {d['node_processes']:>3} node processes "
                       f"({d['layout']}): first tick {d['startup_s']:.1f} s after launch, {d['ticks_per_s']} ticks/s, "
                       f"tick p50 {d['p50_us']:.0f} us p99 {d['p99_us']:.0f} us, node process RSS median "
-                      f"{d['node_rss_mib_median']:.0f} max {d['node_rss_mib_max']:.0f} MiB "
-                      f"({d['mib_per_distributor']:.0f} MiB per distributor), plant {d['plant_rss_mib']:.0f} MiB, "
+                      f"{d['node_rss_mib_median']:.0f} max {d['node_rss_mib_max']:.0f} MiB (PSS max "
+                      f"{d['node_pss_mib_max']:.0f} MiB, {d['mib_per_distributor']:.0f} MiB of PSS per distributor), "
+                      f"plant {d['plant_rss_mib']:.0f} MiB, "
                       f"{d['messages_per_tick']} messages ({d['deliveries_per_tick']} deliveries) per tick", flush=True)
     (out / "scale.json").write_text(json.dumps({"engine": engine, "distributed": dist}, indent=1))
     plot(engine, dist, out / "scale.png")

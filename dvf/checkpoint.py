@@ -15,17 +15,24 @@ from pathlib import Path
 
 import numpy as np
 
+from dvf import pages
 from dvf.errors import DvfError
 
 # File layout (all integers little-endian):
 #   prefix   MAGIC (8 bytes) | format version (u32) | header length H (u32)
-#   header   H bytes of UTF-8 JSON {"meta": {...}, "arrays": [{"name", "dtype", "shape", "offset", "nbytes"}, ...]}
+#   header   H bytes of UTF-8 JSON {"meta": {...}, "arrays": [{"name", "dtype", "shape", "offset", "nbytes",
+#            "skipped"}, ...]}
 #   payload  the arrays' C-order bytes back to back, at the header's offsets (relative to the payload start)
 #   trailer  SHA-256 (32 bytes) of every byte before it
 # The trailer covers the prefix and header too, so a flipped bit anywhere is caught. Every future version must keep
 # MAGIC and the SHA-256 trailer, so the checksum is verified before the version is trusted.
+# Version 2 (version 1 had no "skipped"): an array of SKIP_MIN_BYTES or more leaves out its all-zero blocks of
+# pages.BLOCK_BYTES; "skipped" lists them as [first block, count] runs, ascending, and "nbytes" counts the bytes
+# stored. A big Q table of which a run has visited a few states is written (and hashed) as what it holds.
 MAGIC = b"DVFCKPT\x00"
-VERSION = 1
+VERSION = 2
+READS = (1, 2)  # the versions this dvf reads
+SKIP_MIN_BYTES = 1 << 20
 _PREFIX = struct.Struct("<8sII")
 _DIGEST = 32
 _MIN_SIZE = _PREFIX.size + _DIGEST
@@ -49,7 +56,7 @@ def _error(path: Path, cause: str, fix: str) -> CheckpointError:
 
 
 def _encode_header(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> tuple[bytes, list[np.ndarray]]:
-    """Header bytes and the C-contiguous arrays to write; refuses what the reader could not rebuild exactly."""
+    """Header bytes and the byte runs to write; refuses what the reader could not rebuild exactly."""
     if not isinstance(meta, dict):
         raise _error(path, f"meta is a {type(meta).__name__}, not a dict", "pass a dict of JSON values")
     entries, data, offset = [], [], 0
@@ -61,11 +68,13 @@ def _encode_header(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> tup
             raise _error(path, f"array {name!r} has dtype {a.dtype} which is not stored",
                          "convert it to a numeric, bool or fixed-width string dtype")
         # ascontiguousarray would turn a 0-d array into 1-d; reshape(-1) of a contiguous copy keeps the bytes.
-        flat = np.ascontiguousarray(a.reshape(-1))
+        flat = np.ascontiguousarray(a.reshape(-1)).view(np.uint8)
+        runs, skipped = _stored_runs(flat)
+        stored = sum(r.nbytes for r in runs)
         entries.append({"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "offset": offset,
-                        "nbytes": flat.nbytes})
-        data.append(flat)
-        offset += flat.nbytes
+                        "nbytes": stored, "skipped": skipped})
+        data.extend(runs)
+        offset += stored
     try:
         # allow_nan=False: NaN/Infinity are not JSON, and other readers of the header would choke on them.
         header = json.dumps({"meta": meta, "arrays": entries}, allow_nan=False, separators=(",", ":")).encode()
@@ -73,6 +82,49 @@ def _encode_header(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> tup
         raise _error(path, f"meta is not JSON-serialisable ({e})", "keep meta to str, int, float, bool, None, "
                      "lists and dicts with str keys") from None
     return header, data
+
+
+def _stored_runs(flat: np.ndarray) -> tuple[list[np.ndarray], list[list[int]]]:
+    """The byte runs of `flat` to store and the [first, count] runs of all-zero blocks left out."""
+    if flat.nbytes < SKIP_MIN_BYTES:
+        return [flat], []
+    zero = ~pages.nonzero_blocks(flat)
+    edges = np.flatnonzero(np.diff(np.concatenate(([False], zero, [False])).astype(np.int8)))
+    skipped = [[int(a), int(b - a)] for a, b in zip(edges[::2], edges[1::2], strict=True)]
+    runs, pos = [], 0
+    for first, count in skipped:
+        runs.append(flat[pos : first * pages.BLOCK_BYTES])
+        pos = (first + count) * pages.BLOCK_BYTES
+    runs.append(flat[pos:])
+    return [r for r in runs if r.nbytes], skipped
+
+
+def _rebuild(buf: bytes, at: int, nbytes: int, skipped: list[list[int]]) -> np.ndarray:
+    """The array bytes (all of them) of the `nbytes` stored at buf[at:] with the `skipped` zero blocks put back."""
+    out = np.zeros(nbytes + sum(n for _, n in skipped) * pages.BLOCK_BYTES, dtype=np.uint8)  # zeros stay unmapped
+    src, pos = np.frombuffer(buf, dtype=np.uint8, count=nbytes, offset=at), 0
+    dst = 0
+    for first, count in skipped:
+        n = first * pages.BLOCK_BYTES - dst
+        out[dst : dst + n] = src[pos : pos + n]
+        pos, dst = pos + n, (first + count) * pages.BLOCK_BYTES
+    out[dst:] = src[pos:]
+    return out
+
+
+def _skipped_runs(e: dict, full: int) -> list[list[int]] | None:
+    """An entry's "skipped" runs if well formed (ascending, apart, inside the array's whole blocks), else None."""
+    runs = e.get("skipped", [])
+    if not isinstance(runs, list):
+        return None
+    end = 0
+    for r in runs:
+        if not (isinstance(r, list) and len(r) == 2 and all(type(x) is int for x in r) and r[0] >= end and r[1] > 0):
+            return None
+        end = r[0] + r[1] + 1  # the next run starts after a stored block
+    if runs and (runs[-1][0] + runs[-1][1]) * pages.BLOCK_BYTES > full:
+        return None
+    return runs
 
 
 def _declared_size(buf: bytes) -> int | None:
@@ -99,8 +151,9 @@ def _parse(path: Path, buf: bytes) -> tuple[dict[str, np.ndarray], dict]:
         else:
             cause = f"SHA-256 mismatch, the file is corrupt or truncated ({len(buf)} bytes)"
         raise _error(path, cause, FIX_CORRUPT)
-    if version != VERSION:
-        raise _error(path, f"format version {version}, this dvf reads version {VERSION}", FIX_VERSION)
+    if version not in READS:
+        raise _error(path, f"format version {version}, this dvf reads versions {READS[0]} to {READS[-1]}",
+                     FIX_VERSION)
 
     # With a valid checksum the rest can only fail for a buggy writer, but a clear error beats an odd numpy one.
     def bad(why: str) -> CheckpointError:
@@ -127,11 +180,19 @@ def _parse(path: Path, buf: bytes) -> tuple[dict[str, np.ndarray], dict]:
         if (not isinstance(name, str) or name in arrays or dtype.kind not in _DTYPE_KINDS
                 or not all(isinstance(d, int) and d >= 0 for d in shape)):
             raise bad(f"array entry {e!r} has a bad or duplicate name, dtype or shape")
-        if offset != pos or nbytes != math.prod(shape) * dtype.itemsize or start + pos + nbytes > end:
+        full = math.prod(shape) * dtype.itemsize
+        skipped = _skipped_runs(e, full) if version >= 2 else []
+        if skipped is None:
+            raise bad(f"array {name!r} lists its skipped zero blocks out of order or out of its bounds")
+        if (offset != pos or nbytes != full - sum(n for _, n in skipped) * pages.BLOCK_BYTES
+                or start + pos + nbytes > end):
             raise bad(f"array {name!r} does not fill [{offset}, {offset}+{nbytes}) of the payload consistently")
-        count = math.prod(shape)
-        # .copy(): an owned, aligned, writable array instead of a read-only view pinning the whole file buffer.
-        arrays[name] = np.frombuffer(buf, dtype=dtype, count=count, offset=start + pos).reshape(shape).copy()
+        if skipped:
+            arrays[name] = _rebuild(buf, start + pos, nbytes, skipped).view(dtype).reshape(shape)
+        else:
+            # .copy(): an owned, aligned, writable array instead of a read-only view pinning the whole file buffer.
+            arrays[name] = np.frombuffer(buf, dtype=dtype, count=math.prod(shape), offset=start + pos
+                                         ).reshape(shape).copy()
         pos += nbytes
     if start + pos != end:
         raise bad(f"{end - start - pos} payload bytes belong to no array")
@@ -244,7 +305,7 @@ def save(path: Path, arrays: dict[str, np.ndarray], meta: dict, *, force: bool =
         digest = hashlib.sha256()
         with os.fdopen(fd, "wb") as f:
             prefix = _PREFIX.pack(MAGIC, VERSION, len(header)) + header
-            for chunk in [prefix, *(a.view(np.uint8) for a in data)]:
+            for chunk in [prefix, *data]:
                 f.write(chunk)
                 digest.update(chunk)
             f.write(digest.digest())
@@ -311,7 +372,7 @@ class RoleCheckpoint:
                 then(arrays)
             return
         self.wait_saved()
-        copies = {k: np.array(v, copy=True) for k, v in arrays.items()}
+        copies = {k: pages.copy(v) for k, v in arrays.items()}  # a table's unvisited pages stay unmapped
 
         def write() -> None:
             try:

@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 
-from dvf import rng
+from dvf import pages, rng
 from dvf.errors import DvfError
 from dvf.kernel import compiled_for
 from dvf.ticks import Timeline
@@ -129,9 +129,9 @@ class TabularAgents:
     def load_tables(self, arrays: dict[str, np.ndarray]) -> None:
         """Back to tables saved by table_arrays (CheckpointError-free: the caller checked the names)."""
         if self.sparse is None:
-            self.q[...] = arrays["q"]
+            pages.assign(self.q, arrays["q"])
             if self.updated is not None:
-                self.updated[...] = arrays["updated"]
+                pages.assign(self.updated, arrays["updated"])
         else:
             self.sparse.load(arrays)
             self._acted = []
@@ -139,9 +139,9 @@ class TabularAgents:
     def reset_tables(self) -> None:
         """All entries back to their initial value (learning.q_init)."""
         if self.sparse is None:
-            self.q[...] = self.timeline.learning.q_init
+            self.q = ql.new_tables(self.layout, self.trials.size, self.timeline.learning.q_init)  # unmapped again
             if self.updated is not None:
-                self.updated[...] = False
+                self.updated = np.zeros(self.q.shape, dtype=bool)
         else:
             self.sparse = ql.SparseRows(self.layout.a_max, fill=self.timeline.learning.q_init, compiled=self._force)
             self._acted = []

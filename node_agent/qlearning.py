@@ -6,6 +6,7 @@ All nodes' tables of one run live in one flat float32 row; node i owns the slice
 
 from __future__ import annotations
 
+import math
 import mmap
 from dataclasses import dataclass
 
@@ -44,7 +45,13 @@ def table_layout(n_states: np.ndarray, n_actions: np.ndarray) -> TableLayout:
 
 
 def new_tables(layout: TableLayout, n_runs: int, q_init: float = 0.0) -> np.ndarray:
-    """(B, total) Q tables with every entry at q_init (float32)."""
+    """(B, total) Q tables with every entry at q_init (float32).
+
+    At +0.0 (the default) they come from np.zeros: a page is mapped only when a state of it is first
+    updated, so the rows of states never reached take no memory.
+    """
+    if q_init == 0.0 and math.copysign(1.0, q_init) > 0:
+        return np.zeros((n_runs, layout.total), dtype=np.float32)
     return np.full((n_runs, layout.total), q_init, dtype=np.float32)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import struct
 
@@ -60,6 +61,51 @@ def test_round_trip(path):
         assert got[name].flags.writeable and got[name].flags.c_contiguous and got[name].flags.aligned
     got["q"][0, 0] = 42.0  # owned copies: writing one does not touch the other arrays
     assert got["visits"][0, 0] == arrays["visits"][0, 0]
+
+
+def mostly_zero_table() -> np.ndarray:
+    """A 4 MiB table with a few written entries: one -0.0 (a zero value, a nonzero bit), one in the last block."""
+    q = np.zeros((1, 2**20 + 3), dtype=np.float32)
+    q[0, [5, 300_000, 300_001, 2**20 + 2]] = [1.5, -0.0, np.nan, 2.0]
+    return q
+
+
+def test_a_mostly_zero_table_is_stored_as_what_it_holds(path):
+    q = mostly_zero_table()
+    ck.save(path, {"table": q, **small_arrays()}, META)
+    assert path.stat().st_size < 100_000  # three blocks of 16 KiB and the header, not 4 MiB
+    got, meta = ck.load(path)
+    assert meta == META and got["table"].shape == q.shape and got["table"].tobytes() == q.tobytes()
+    assert got["table"].flags.writeable and got["table"].flags.c_contiguous
+    assert got["q"].tobytes() == small_arrays()["q"].tobytes()
+
+
+def test_a_version_1_file_is_still_read(path):
+    # Version 1 stored every byte and had no "skipped": the file a checkpoint of the last release left.
+    arrays = {"q": mostly_zero_table(), "t": np.array([7], dtype=np.int64)}
+    entries, offset = [], 0
+    for name, a in arrays.items():
+        entries.append({"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "offset": offset,
+                        "nbytes": a.nbytes})
+        offset += a.nbytes
+    header = json.dumps({"meta": META, "arrays": entries}).encode()
+    body = struct.pack("<8sII", ck.MAGIC, 1, len(header)) + header + b"".join(a.tobytes() for a in arrays.values())
+    path.write_bytes(body + hashlib.sha256(body).digest())
+    got, meta = ck.load(path)
+    assert meta == META and all(got[k].tobytes() == a.tobytes() for k, a in arrays.items())
+
+
+def test_skipped_runs_that_break_the_layout_are_refused(path):
+    ck.save(path, {"q": mostly_zero_table()}, META)
+    buf = path.read_bytes()[:-32]
+    _, _, hlen = struct.unpack_from("<8sII", buf)
+    header = json.loads(buf[16 : 16 + hlen])
+    header["arrays"][0]["skipped"][0][0] += 1000  # past the table's end
+    new = json.dumps(header).encode()
+    body = struct.pack("<8sII", ck.MAGIC, ck.VERSION, len(new)) + new + buf[16 + hlen :]
+    path.write_bytes(body + hashlib.sha256(body).digest())
+    with pytest.raises(CheckpointError, match="skipped zero blocks"):
+        ck.load(path)
 
 
 def test_non_contiguous_and_big_endian_arrays_round_trip(path):
@@ -163,7 +209,7 @@ def test_wrong_version_is_refused(path):
     with pytest.raises(CheckpointError) as e:
         ck.load(path)
     msg = assert_one_line(e, path)
-    assert f"format version {ck.VERSION + 1}" in msg and f"reads version {ck.VERSION}" in msg
+    assert f"format version {ck.VERSION + 1}" in msg and f"reads versions 1 to {ck.VERSION}" in msg
     assert ck.FIX_VERSION in msg
 
 

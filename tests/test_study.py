@@ -20,13 +20,18 @@ from studies.runs import Job, bucket_costs, run_job
 from tests.helpers import CHAIN3, DVF, ROOT, engine_run, read_summary, steps_cfg, write_grid
 
 # cost_series_sha256 of engine runs (6000 learning + 1500 evaluation ticks) measured on the commit before
-# the ablation fields existed (1cf63b5): the defaults must keep them bit for bit.
+# the ablation fields existed (1cf63b5): the defaults must keep them bit for bit. Grids C and D (meshed:
+# numpy's LAPACK solve, and numpy's SIMD loops) end in other bits on another CPU, as OpenBLAS and numpy
+# pick their kernels by the CPU: the second digest is the same commit's series on an AVX2-only AMD EPYC
+# (c7edaed, where the first held on the CI machine of its day). Either is the old series; anything else is not.
 BEFORE_ABLATIONS = {
-    ("A", "global", 0): "9ba1cc3041e4f185825e6cef3ec60468595e824c3f8c7264b50137a376ff059a",
-    ("B", "dvf", 0): "9962cb523c5d3d2045da6ab31ff5d7938ef348d8dab40e4f15061f4cc8ba877a",
-    ("C", "dvf", 1): "78f7d3bca779b1b9718a5b885df4ad4f9660524471bb85bff22282894f557e76",
-    ("D", "dreward", 1): "356949fd7081b700e8dd49373d890323887d9b16b1cedfd71f460540f3cefe58",
-    ("B", "local", 1): "82a0f403888ef5fcb8ddda95af208f481d68b2f63cc9eaf1e15adb073d74fb5c",
+    ("A", "global", 0): ("9ba1cc3041e4f185825e6cef3ec60468595e824c3f8c7264b50137a376ff059a",),
+    ("B", "dvf", 0): ("9962cb523c5d3d2045da6ab31ff5d7938ef348d8dab40e4f15061f4cc8ba877a",),
+    ("C", "dvf", 1): ("78f7d3bca779b1b9718a5b885df4ad4f9660524471bb85bff22282894f557e76",
+                      "7f958b86337e4e6d13838397361698e5d2bdd115c4b659a953d20ccb2e2350cd"),
+    ("D", "dreward", 1): ("356949fd7081b700e8dd49373d890323887d9b16b1cedfd71f460540f3cefe58",
+                          "5ad6a1c0d6cf678658a961020c2e72a636828be4098762a9b5e552023c0a4424"),
+    ("B", "local", 1): ("82a0f403888ef5fcb8ddda95af208f481d68b2f63cc9eaf1e15adb073d74fb5c",),
 }
 ABLATIONS = ["learning.q_init=-50", "learning.q_first_update=replace", "learning.alpha_shape=linear",
              "learning.alpha_shape=constant", "learning.eps_shape=linear", "learning.episode_end=terminal",
@@ -41,7 +46,7 @@ def with_protocol(cfg: ExperimentConfig, learn: int, evals: int) -> ExperimentCo
 def test_the_default_learning_fields_give_the_cost_series_of_before(key):
     grid, alg, trial = key
     cost, _ = engine_run(grid, alg, steps_cfg(6000, 1500), trial)
-    assert cost_sha256(cost) == BEFORE_ABLATIONS[key]
+    assert cost_sha256(cost) in BEFORE_ABLATIONS[key]
 
 
 @pytest.mark.parametrize("override", ABLATIONS)
