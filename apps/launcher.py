@@ -39,7 +39,10 @@ def topology_of(grid: str, topology: str) -> str:
 
 
 def node_groups(distributors: list[str], per_process: int) -> list[list[str]]:
-    """The distributors split in grid order into node processes of at most `per_process` each (0: auto)."""
+    """The distributors split, in the order given, into node processes of at most `per_process` each (0: auto).
+
+    dvf up gives them in the grid's depth-first order (Grid.depth_first), which keeps neighbours together.
+    """
     k = per_process or (1 if len(distributors) <= MESH_MAX_DISTRIBUTORS else AUTO_NODES_PER_PROCESS)
     return [distributors[i : i + k] for i in range(0, len(distributors), k)]
 
@@ -64,7 +67,7 @@ def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str, to
              {"role": "plant", "id": "plant", "argv": [*py, "plant", *common, *peer]}]
     rows += [{"role": "node", "id": ds[0] if len(ds) == 1 else f"{ds[0]}-{ds[-1]}",
               "argv": [*py, "node_agent", "--id", ",".join(ds), *common, *peer]}
-             for ds in node_groups(list(g.distributors), per_process)]
+             for ds in node_groups(list(g.depth_first), per_process)]
     return rows
 
 

@@ -122,7 +122,7 @@ def plant(grid: str, ticks: int, per_process: int) -> dict:
         svc.watch_liveliness(svc.keys.alive_all)
         pubs = [svc.publisher(f"floor/obs/{d}") for d in g.distributors]
         svc.announce()
-        groups = node_groups(list(g.distributors), per_process)
+        groups = node_groups(list(g.depth_first), per_process)
         kids = [subprocess.Popen([sys.executable, __file__, "--node", ep, "--grid", grid, "--id", ",".join(ds),
                                   "--ticks", str(ticks)], stdout=subprocess.PIPE, text=True) for ds in groups]
         alive: set[str] = set()
@@ -203,7 +203,7 @@ def _compare(grid: str, ticks: int, k: int, no_real: bool) -> None:
     s = real_run(grid, ticks, k)
     cpu = {w: v / ticks * 1e6 for w, v in s["tick_cpu_seconds"].items()}
     # Each node of a group reports its process's CPU: count each process once, then share it out.
-    groups = node_groups(list(load_grid(grid).distributors), k)
+    groups = node_groups(list(load_grid(grid).depth_first), k)
     node_mean = sum(max(cpu[f"node/{d}"] for d in ds) for ds in groups) / sum(len(ds) for ds in groups)
     node_max = max(max(cpu[f"node/{d}"] for d in ds) / len(ds) for ds in groups)
     print(f"{what} dvf up, same length: {s['ticks_per_second']:.0f} ticks/s, tick p50 "

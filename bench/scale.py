@@ -82,7 +82,7 @@ def distributed_point(grid: Path, topology: str, per_process: int, ticks: int, o
     from plant.grid import load_grid
 
     g = load_grid(grid)
-    groups = node_groups(list(g.distributors), per_process)
+    groups = node_groups(list(g.depth_first), per_process)
     run = out / f"up-{g.n_dist}-{topology}-{per_process}"
     for stale in ("events.jsonl", "summary.json", "pids.json"):  # an earlier run's, read below before dvf up's own
         (run / stale).unlink(missing_ok=True)

@@ -153,6 +153,25 @@ class Grid:
         return tuple(tuple(sorted(s)) for s in nb)
 
     @cached_property
+    def depth_first(self) -> tuple[str, ...]:
+        """The distributors in depth-first order from D0 (then from each one not reached), neighbours ascending.
+
+        Cut into runs, this order keeps neighbours together: a radial feeder's runs are mostly whole
+        subtrees, so node groups built from it (apps.launcher.node_groups) exchange few values between them.
+        """
+        order: list[int] = []
+        seen = [False] * self.n_dist
+        for root in range(self.n_dist):
+            stack = [root]
+            while stack:
+                i = stack.pop()
+                if not seen[i]:
+                    seen[i] = True
+                    order.append(i)
+                    stack.extend(j for j in reversed(self.neighbours[i]) if not seen[j])
+        return tuple(self.distributors[i] for i in order)
+
+    @cached_property
     def adjacency(self) -> np.ndarray:
         """(N, N) bool adjacency between distributors."""
         adj = np.zeros((self.n_dist, self.n_dist), dtype=bool)

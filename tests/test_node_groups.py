@@ -17,6 +17,8 @@ from dvf import wire
 from dvf.service import SHARED, Group, Hub, Service
 from dvf.signals import Stop, install_signal_handlers
 from dvf.transport import TransportConfig, free_tcp_endpoint, open_session
+from plant.generate import GridSpec, generate
+from plant.grid import load_grid
 from tests.helpers import (
     DVF,
     ROOT,
@@ -31,13 +33,39 @@ from tests.helpers import (
     read_summary,
     steps_cfg,
     wait_until,
+    write_grid,
 )
 from tests.test_distributed import dvf_up, node_table_sha
 
 pytestmark = pytest.mark.distributed
 
 
-def test_distributors_are_grouped_in_grid_order():
+def small_tree(edges: list[tuple[int, int]], n: int) -> str:
+    """A grid file: P - D0, the distributor lines `edges`, and a city at D{n-1}."""
+    body = ['name = "t"', '[[providers]]', 'id = "P"', 'volt = 100.0']
+    body += [f'[[distributors]]\nid = "D{i}"' for i in range(n)]
+    body += ['[[cities]]', 'id = "C"', 'v_des_volt = 80.0', 'r_load_ohm = 20.0']
+    lines = [("P", "D0"), *((f"D{a}", f"D{b}") for a, b in edges), (f"D{n - 1}", "C")]
+    body += [f'[[lines]]\nid = {k}\na = "{a}"\nb = "{b}"' for k, (a, b) in enumerate(lines)]
+    return "\n".join(body) + "\n"
+
+
+def test_the_depth_first_order_keeps_a_feeders_neighbours_in_one_group(tmp_path):
+    # D0 - D1 - D3, D0 - D2 - D4 - D5 and D2 - D6: each branch is visited whole before the next.
+    g = load_grid(str(write_grid(tmp_path, small_tree([(0, 1), (1, 3), (0, 2), (2, 4), (4, 5), (2, 6)], 7))))
+    assert g.depth_first == ("D0", "D1", "D3", "D2", "D4", "D5", "D6")
+    text, feeder, _ = generate(GridSpec(family="tree", distributors=64, branching=3, seed=0), restarts=0)
+
+    def crossing(order) -> int:  # values a tick sends from one group to another
+        where = {d: k for k, ds in enumerate(node_groups(list(order), 0)) for d in ds}
+        return sum(where[d] != where[feeder.distributors[j]] for i, d in enumerate(feeder.distributors)
+                   for j in feeder.neighbours[i])
+
+    assert sorted(feeder.depth_first) == sorted(feeder.distributors)
+    assert crossing(feeder.depth_first) == 20 and crossing(feeder.distributors) == 60  # of 126
+
+
+def test_distributors_are_grouped_in_the_order_given():
     names = [f"D{i}" for i in range(7)]
     assert node_groups(names, 3) == [["D0", "D1", "D2"], ["D3", "D4", "D5"], ["D6"]]
     assert node_groups(names, 1) == [[n] for n in names]
