@@ -88,7 +88,8 @@ def _stored_runs(flat: np.ndarray) -> tuple[list[np.ndarray], list[list[int]]]:
     """The byte runs of `flat` to store and the [first, count] runs of all-zero blocks left out."""
     if flat.nbytes < SKIP_MIN_BYTES:
         return [flat], []
-    zero = ~pages.nonzero_blocks(flat)
+    # Whole blocks only: the last, partial one is always stored (a skipped run counts whole blocks).
+    zero = ~pages.nonzero_blocks(flat[: flat.nbytes - flat.nbytes % pages.BLOCK_BYTES])
     edges = np.flatnonzero(np.diff(np.concatenate(([False], zero, [False])).astype(np.int8)))
     skipped = [[int(a), int(b - a)] for a, b in zip(edges[::2], edges[1::2], strict=True)]
     runs, pos = [], 0

@@ -27,22 +27,21 @@ def copy(src: np.ndarray) -> np.ndarray:
     return out
 
 
-def nonzero_blocks(flat: np.ndarray) -> np.ndarray:
-    """(ceil(bytes / BLOCK_BYTES),) bool: whether each block of a flat uint8 array holds a nonzero bit."""
-    head = flat.size - flat.size % BLOCK_BYTES
+def nonzero_blocks(run: np.ndarray) -> np.ndarray:
+    """(blocks,) bool: whether each block of a uint8 run (a whole number of blocks) holds a nonzero bit."""
     # Bits, not values: -0.0 and NaN payloads count as written.
-    out = _blocks(flat[:head]).any(axis=1)
-    return np.append(out, flat[head:].any()) if head < flat.size else out
+    return _blocks(run).any(axis=1)
 
 
 def _assign(dst: np.ndarray, src: np.ndarray, dst_is_zero: bool) -> None:
     d, s = _bytes(dst), _bytes(np.ascontiguousarray(src))
     head = d.size - d.size % BLOCK_BYTES
     if head:
-        d2, s2 = _blocks(d[:head]), _blocks(s[:head])
-        write = s2.any(axis=1) if dst_is_zero else s2.any(axis=1) | d2.any(axis=1)
-        d2[write] = s2[write]
-    d[head:] = s[head:]
+        write = nonzero_blocks(s[:head])
+        if not dst_is_zero:
+            write |= nonzero_blocks(d[:head])
+        _blocks(d[:head])[write] = _blocks(s[:head])[write]
+    d[head:] = s[head:]  # the last, partial block: always copied
 
 
 def _bytes(a: np.ndarray) -> np.ndarray:

@@ -80,6 +80,14 @@ def test_a_mostly_zero_table_is_stored_as_what_it_holds(path):
     assert got["q"].tobytes() == small_arrays()["q"].tobytes()
 
 
+def test_a_table_ending_in_a_zero_partial_block_round_trips(path):
+    q = np.zeros((1, 2**20 + 3), dtype=np.float32)  # 4 MiB and 12 bytes, every block zero but one
+    q[0, 5] = 1.5
+    ck.save(path, {"q": q}, META)
+    assert path.stat().st_size < 100_000
+    assert ck.load(path)[0]["q"].tobytes() == q.tobytes()
+
+
 def test_a_version_1_file_is_still_read(path):
     # Version 1 stored every byte and had no "skipped": the file a checkpoint of the last release left.
     arrays = {"q": mostly_zero_table(), "t": np.array([7], dtype=np.int64)}
