@@ -16,7 +16,7 @@ from apps import flags
 from dvf.errors import RunError, UsageError
 from dvf.signals import Stop, install_signal_handlers
 from dvf.transport import free_tcp_endpoint
-from plant.grid import load_grid
+from plant.grid import Grid, load_grid
 
 STOP_GRACE_S = 10.0  # s the processes get to end by themselves (saving their checkpoints) before SIGKILL
 STOP_SIGNALS = {signal.SIGTERM, signal.SIGINT}
@@ -39,12 +39,14 @@ def topology_of(grid: str, topology: str) -> str:
 
 
 def node_groups(distributors: list[str], per_process: int) -> list[list[str]]:
-    """The distributors split, in the order given, into node processes of at most `per_process` each (0: auto).
-
-    dvf up gives them in the grid's depth-first order (Grid.depth_first), which keeps neighbours together.
-    """
+    """The distributors split, in the order given, into node processes of at most `per_process` each (0: auto)."""
     k = per_process or (1 if len(distributors) <= MESH_MAX_DISTRIBUTORS else AUTO_NODES_PER_PROCESS)
     return [distributors[i : i + k] for i in range(0, len(distributors), k)]
+
+
+def grid_groups(g: Grid, per_process: int) -> list[list[str]]:
+    """The node processes `dvf up` starts for a grid: node_groups in its depth-first order (neighbours together)."""
+    return node_groups(list(g.depth_first), per_process)
 
 
 def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str, topology: str = "mesh",
@@ -67,7 +69,7 @@ def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str, to
              {"role": "plant", "id": "plant", "argv": [*py, "plant", *common, *peer]}]
     rows += [{"role": "node", "id": ds[0] if len(ds) == 1 else f"{ds[0]}-{ds[-1]}",
               "argv": [*py, "node_agent", "--id", ",".join(ds), *common, *peer]}
-             for ds in node_groups(list(g.depth_first), per_process)]
+             for ds in grid_groups(g, per_process)]
     return rows
 
 

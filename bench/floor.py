@@ -110,7 +110,7 @@ def _cpu_s() -> float:
 
 
 def plant(grid: str, ticks: int, per_process: int) -> dict:
-    from apps.launcher import node_groups
+    from apps.launcher import grid_groups
     from dvf.service import Service, wait_until
     from dvf.transport import TransportConfig, free_tcp_endpoint
     from plant.grid import load_grid
@@ -122,7 +122,7 @@ def plant(grid: str, ticks: int, per_process: int) -> dict:
         svc.watch_liveliness(svc.keys.alive_all)
         pubs = [svc.publisher(f"floor/obs/{d}") for d in g.distributors]
         svc.announce()
-        groups = node_groups(list(g.depth_first), per_process)
+        groups = grid_groups(g, per_process)
         kids = [subprocess.Popen([sys.executable, __file__, "--node", ep, "--grid", grid, "--id", ",".join(ds),
                                   "--ticks", str(ticks)], stdout=subprocess.PIPE, text=True) for ds in groups]
         alive: set[str] = set()
@@ -190,7 +190,7 @@ def main() -> None:
 
 def _compare(grid: str, ticks: int, k: int, no_real: bool) -> None:
     """The floor of one grid and layout, then the real run beside it."""
-    from apps.launcher import node_groups
+    from apps.launcher import grid_groups
     from plant.grid import load_grid
 
     f = plant(grid, ticks, k)
@@ -203,7 +203,7 @@ def _compare(grid: str, ticks: int, k: int, no_real: bool) -> None:
     s = real_run(grid, ticks, k)
     cpu = {w: v / ticks * 1e6 for w, v in s["tick_cpu_seconds"].items()}
     # Each node of a group reports its process's CPU: count each process once, then share it out.
-    groups = node_groups(list(load_grid(grid).depth_first), k)
+    groups = grid_groups(load_grid(grid), k)
     node_mean = sum(max(cpu[f"node/{d}"] for d in ds) for ds in groups) / sum(len(ds) for ds in groups)
     node_max = max(max(cpu[f"node/{d}"] for d in ds) / len(ds) for ds in groups)
     print(f"{what} dvf up, same length: {s['ticks_per_second']:.0f} ticks/s, tick p50 "

@@ -78,11 +78,11 @@ def memory_mib(pid: int) -> tuple[float, float] | None:
 
 def distributed_point(grid: Path, topology: str, per_process: int, ticks: int, out: Path) -> dict:
     """One `dvf up`: launch to first tick, ticks/s, tick percentiles, per-process RSS mid-run."""
-    from apps.launcher import node_groups
+    from apps.launcher import grid_groups
     from plant.grid import load_grid
 
     g = load_grid(grid)
-    groups = node_groups(list(g.depth_first), per_process)
+    groups = grid_groups(g, per_process)
     run = out / f"up-{g.n_dist}-{topology}-{per_process}"
     for stale in ("events.jsonl", "summary.json", "pids.json"):  # an earlier run's, read below before dvf up's own
         (run / stale).unlink(missing_ok=True)

@@ -7,7 +7,7 @@ import subprocess
 
 import pytest
 
-from apps.launcher import node_groups
+from apps.launcher import grid_groups
 from plant.generate import GridSpec, generate
 from tests.helpers import DVF, ROOT, engine_sha256, read_summary, steps_cfg
 
@@ -39,7 +39,7 @@ def test_a_64_distributor_feeder_distributed_equals_the_engine(tmp_path):
     s = _up_equals_engine(str(path), tmp_path / "up", 400, 100)
     assert len(s["nodes"]) == 64
     assert (tmp_path / "up" / "logs" / "router-router.log").exists()  # auto chose the router topology
-    groups = node_groups(list(g.depth_first), 0)  # auto: four node processes of 16, in depth-first order
+    groups = grid_groups(g, 0)  # auto: four node processes of 16, in depth-first order
     assert len(groups) == 4
     assert sorted(p.name for p in (tmp_path / "up" / "logs").glob("node-*.log")) == sorted(
         f"node-{ds[0]}-{ds[-1]}.log" for ds in groups)
