@@ -24,23 +24,25 @@ POLL_S = 0.1  # s between looks at the children
 
 
 TOPOLOGIES = ("auto", "mesh", "router")
-# auto: a peer mesh up to this many distributors, clients of one router beyond (README "Large grids":
-# an idle mesh's keep-alive traffic grows with the square of its processes, a router's linearly).
-MESH_MAX_DISTRIBUTORS = 16
-# auto: one distributor per node process up to MESH_MAX_DISTRIBUTORS, beyond that this many per process.
+# auto: a peer mesh up to this many node processes, clients of one router beyond (README "Large grids":
+# an idle mesh's keep-alive traffic grows with the square of its processes, a router's linearly; a
+# mesh of a few node groups is faster than their router, which handles every message twice).
+MESH_MAX_NODE_PROCESSES = 16
+# auto: one distributor per node process up to this many distributors, beyond that AUTO_NODES_PER_PROCESS.
+AUTO_SOLO_MAX_DISTRIBUTORS = 16
 AUTO_NODES_PER_PROCESS = 16
 
 
-def topology_of(grid: str, topology: str) -> str:
-    """The topology to run: `auto` is mesh or router by the grid's size."""
+def topology_of(grid: str, topology: str, per_process: int = 0) -> str:
+    """The topology to run: `auto` is mesh or router by the number of node processes."""
     if topology != "auto":
         return topology
-    return "mesh" if load_grid(grid).n_dist <= MESH_MAX_DISTRIBUTORS else "router"
+    return "mesh" if len(grid_groups(load_grid(grid), per_process)) <= MESH_MAX_NODE_PROCESSES else "router"
 
 
 def node_groups(distributors: list[str], per_process: int) -> list[list[str]]:
     """The distributors split, in the order given, into node processes of at most `per_process` each (0: auto)."""
-    k = per_process or (1 if len(distributors) <= MESH_MAX_DISTRIBUTORS else AUTO_NODES_PER_PROCESS)
+    k = per_process or (1 if len(distributors) <= AUTO_SOLO_MAX_DISTRIBUTORS else AUTO_NODES_PER_PROCESS)
     return [distributors[i : i + k] for i in range(0, len(distributors), k)]
 
 
@@ -281,7 +283,8 @@ def _up_new(args: argparse.Namespace) -> int:
         args.checkpoint_dir = str(ckpt)
     if args.nodes_per_process < 0:
         raise UsageError(f"--nodes-per-process {args.nodes_per_process}: give 0 (auto) or a positive count")
-    return up(rc.grid_file, flags.common_argv(args), Path(args.out), topology=topology_of(rc.grid_file, args.topology),
+    return up(rc.grid_file, flags.common_argv(args), Path(args.out),
+              topology=topology_of(rc.grid_file, args.topology, args.nodes_per_process),
               per_process=args.nodes_per_process)
 
 
@@ -293,8 +296,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", metavar="DIR", help="continue the stopped run in DIR (its pids.json and checkpoints)")
     p.add_argument("--topology", default="auto", choices=TOPOLOGIES,
                    help=f"mesh: every process a Zenoh peer; router: a dvf router and its clients; auto: mesh up to "
-                        f"{MESH_MAX_DISTRIBUTORS} distributors, router beyond (default auto)")
+                        f"{MESH_MAX_NODE_PROCESSES} node processes, router beyond (default auto)")
     p.add_argument("--nodes-per-process", type=int, default=0, metavar="K",
                    help=f"distributors per node process, sharing its session and thread; 0: auto (1 up to "
-                        f"{MESH_MAX_DISTRIBUTORS} distributors, {AUTO_NODES_PER_PROCESS} beyond; default 0)")
+                        f"{AUTO_SOLO_MAX_DISTRIBUTORS} distributors, {AUTO_NODES_PER_PROCESS} beyond; default 0)")
     p.set_defaults(func=cmd_up)

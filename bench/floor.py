@@ -6,8 +6,9 @@ One "plant" process puts an observation for every distributor and waits for ever
 distributor answers each observation with a request and a neighbour message and waits for its
 neighbours' messages, as `dvf up` does, with the same sessions, publishers and receive path
 (dvf.service), but no decoding, learning or physics. With --nodes-per-process K the distributors
-run K to a process on one session, each with its own subscriptions and token, as node groups do
-(and the real run is `dvf up --nodes-per-process K`); each K in the list is measured in turn. Its
+run K to a process on one session, each with its own subscriptions and token, and the group sends
+its distributors' requests of a tick as one message, as node groups do (and the real run is `dvf up
+--nodes-per-process K`); each K in the list is measured in turn. Its
 tick rate is the ceiling any implementation of the design reaches on this machine with
 zenoh-python in that layout; the real run's rate
 is printed beside it, from a `dvf up` of the same length, with each process's CPU per tick (start-up
@@ -50,6 +51,10 @@ def node(endpoint: str, grid: str, names: list[str], ticks: int) -> None:
             for j in nbrs[n]:
                 svc.subscribe(f"floor/nb/{j}", f"nb/{n}")
             pubs[n] = svc.publisher(f"floor/req/{n}"), svc.publisher(f"floor/nb/{n}")
+        # A group sends its distributors' requests of a tick as one message (node_agent.RequestBatch):
+        # once all have asked, or when its inbox runs dry.
+        batch_pub = svc.publisher(f"floor/req/{names[0]}-{names[-1]}") if len(names) > 1 else None
+        asked: dict[int, int] = {}  # tick -> requests queued
         svc.watch_liveliness(svc.keys.alive_all)
         tokens = [svc.session.liveliness().declare_token(svc.keys.alive("node", n, svc.instance)) for n in names]
         seen: dict[str, dict[int, int]] = {n: {} for n in names}  # tick -> neighbour messages of it so far
@@ -66,13 +71,23 @@ def node(endpoint: str, grid: str, names: list[str], ticks: int) -> None:
                         return
                     early[n] -= 1
                     body = t.to_bytes(4, "little") + PAYLOAD
-                    pubs[n][0].put(body)
+                    if batch_pub is None:
+                        pubs[n][0].put(body + (1).to_bytes(4, "little"))
+                    else:
+                        asked[t] = asked.get(t, 0) + 1
+                        if asked[t] == len(names):
+                            flush()
                     pubs[n][1].put(body)
                     acted[n] = True
                 if seen[n].get(t, 0) < len(nbrs[n]):  # this tick's neighbour terms, as a learner waits
                     return
                 seen[n].pop(t, None)
                 t_of[n], acted[n] = t + 1, False
+
+        def flush() -> None:
+            for t, k in sorted(asked.items()):
+                batch_pub.put(t.to_bytes(4, "little") + PAYLOAD[:32] * k + k.to_bytes(4, "little"))
+            asked.clear()
 
         def take(item) -> None:
             kind, _, n = item.tag.partition("/")
@@ -88,7 +103,10 @@ def node(endpoint: str, grid: str, names: list[str], ticks: int) -> None:
 
         def pump(done) -> bool:
             while not done():
-                item = svc.get(30.0)
+                item = svc.get(0.0)
+                if item is None and asked:
+                    flush()
+                item = item or svc.get(30.0)
                 if item is None:
                     return False
                 take(item)
@@ -149,7 +167,7 @@ def plant(grid: str, ticks: int, per_process: int) -> dict:
                 if item is None:
                     raise SystemExit(f"a request of tick {t} never came")
                 if item.tag == "req" and _tick_of(item.payload) == t:
-                    got += 1
+                    got += int.from_bytes(item.payload[-4:], "little")  # a group's message carries several
             stamps[t + 1] = time.perf_counter()
         self1 = resource.getrusage(resource.RUSAGE_SELF)
         node_cpu_s = [json.loads(k.communicate(timeout=30)[0].strip().splitlines()[-1])["tick_cpu_s"] for k in kids]

@@ -565,13 +565,15 @@ def drive(steps: Steps, svc: Service) -> Any:
 
 
 def serve_group(make: Callable[[Service, str], Role], tc: TransportConfig, rc: RunConfig, role: str,
-                idents: list[str], profile_name: str, stopped_code: int = 0) -> int:
+                idents: list[str], profile_name: str, stopped_code: int = 0,
+                idle: Callable[[], None] | None = None) -> int:
     """Run several roles in one process and one thread, on one shared session (`dvf node --id D1,D2`).
 
     Each role has its own service (routes, token, log, counters) as if alone in its process, so the
     wire sees the same messages; the services share one inbox and one subscriber per key (Hub), and
     each item resumes only the roles whose services routed it. The first error, SIGTERM or Ctrl-C
-    stops them all; each saves its checkpoint on the way out.
+    stops them all; each saves its checkpoint on the way out. `idle()` runs whenever the inbox is
+    empty, before the group waits for it (to send what its roles batched).
     """
     install_signal_handlers()
     try:
@@ -588,7 +590,7 @@ def serve_group(make: Callable[[Service, str], Role], tc: TransportConfig, rc: R
             for svc in services:
                 svc.__enter__()
             group = Group(inbox, services, [make(svc, ident) for svc, ident in zip(services, idents, strict=True)],
-                          hub)
+                          hub, idle)
             code = run_profiled(group.run, profile_name)
         finally:
             for svc in services:
@@ -604,8 +606,8 @@ class Group:
     """Roles whose steps take turns in one thread, resumed by their own inbox items or their timeouts."""
 
     def __init__(self, inbox: queue.SimpleQueue[Item], services: list[Service], roles: list[Role],
-                 hub: Hub | None = None) -> None:
-        self.inbox, self.services, self.roles, self.hub = inbox, services, roles, hub
+                 hub: Hub | None = None, idle: Callable[[], None] | None = None) -> None:
+        self.inbox, self.services, self.roles, self.hub, self.idle = inbox, services, roles, hub, idle
         self.steps: dict[int, Steps] = {}
         self.due: dict[int, float] = {}  # role -> monotonic time its current wait ends
         self._heap: list[tuple[float, int]] = []  # (time, role) of every wait; stale where due differs
@@ -622,6 +624,8 @@ class Group:
                 if not self.steps:
                     break
                 self.services[0].beat()
+                if self.idle is not None and self.inbox.empty():
+                    self.idle()
                 item = self._get(self._next_due() - time.monotonic())
                 if item is None:
                     continue

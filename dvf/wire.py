@@ -66,6 +66,10 @@ class Keys:
         """Node -> plant: the node's resistance requests, every tick."""
         return f"{self.base}/req/{node}"
 
+    def reqs(self, group: str) -> str:
+        """Node group -> plant: the requests of a group's distributors at one tick, in one message."""
+        return f"{self.base}/reqs/{group}"
+
     @property
     def reward(self) -> str:
         """Plant -> all: the global reward broadcast (read by global-reward nodes)."""
@@ -158,6 +162,25 @@ class Request(Msg):
 
 
 @dataclass(frozen=True)
+class Requests(Msg):
+    """Node group -> plant: what each of ``nodes`` would send as its Request of ``tick``, in one message.
+
+    ``lines[k]`` and ``requests[k]`` are node ``nodes[k]``'s. The sender is the group's id (its key's
+    last segment); the plant takes each entry as that node's Request, with the same checks.
+    """
+
+    KIND: ClassVar[str] = "reqs"
+    nodes: tuple[str, ...]
+    lines: tuple[tuple[int, ...], ...]
+    requests: tuple[tuple[int, ...], ...]
+
+    def entries(self) -> list[Request]:
+        """The Requests it carries."""
+        return [Request(self.run, self.tick, n, lines=ln, requests=rq)
+                for n, ln, rq in zip(self.nodes, self.lines, self.requests, strict=True)]
+
+
+@dataclass(frozen=True)
 class GlobalReward(Msg):
     """Plant -> all: R = sum_i R_i of the transition into the state of ``tick``."""
 
@@ -202,7 +225,8 @@ class Log(Msg):
     data: dict
 
 
-KINDS: dict[str, type[Msg]] = {c.KIND: c for c in (Obs, Neighbour, Request, GlobalReward, Cost, Control, Log)}
+KINDS: dict[str, type[Msg]] = {c.KIND: c for c in (Obs, Neighbour, Request, Requests, GlobalReward, Cost, Control,
+                                                    Log)}
 CONTROL_COMMANDS = ("start", "grant", "stop", "resend", "hold", "rollback", "go")
 
 _HEADER = {"run", "tick", "sender"}
@@ -261,6 +285,13 @@ def _strs(v: Any) -> Any:
     return tuple(v) if _sequence(v) and all(type(x) is str for x in v) else _BAD
 
 
+def _int_rows(v: Any) -> Any:
+    if not _sequence(v):
+        return _BAD
+    out = tuple(_ints(x) for x in v)
+    return _BAD if _BAD in out else out
+
+
 def _lines(v: Any) -> Any:
     if not _sequence(v):
         return _BAD
@@ -285,6 +316,7 @@ _DECODERS: dict[str, tuple[Any, str]] = {
     "tuple[int, ...]": (_ints, "a list of int"),
     "tuple[float, ...]": (_floats, "a list of finite numbers"),
     "tuple[str, ...]": (_strs, "a list of str"),
+    "tuple[tuple[int, ...], ...]": (_int_rows, "a list of lists of int"),
     "tuple[tuple[int, float, int], ...]": (_lines, "a list of [line, finite volt, level]"),
 }
 # (name, optional, decoder, what it must be) of each kind's body fields.
@@ -317,6 +349,15 @@ def _check_body(cls: type[Msg], kw: dict[str, Any]) -> None:
         raise WireError("bad-value", "req: 'lines' and 'requests' differ in length")
     if cls is Request and any(r not in (-1, 0, 1) for r in kw["requests"]):
         raise WireError("bad-value", "req: requests must be -1, 0 or +1")
+    if cls is Requests:
+        if not len(kw["nodes"]) == len(kw["lines"]) == len(kw["requests"]):
+            raise WireError("bad-value", "reqs: 'nodes', 'lines' and 'requests' differ in length")
+        if len(set(kw["nodes"])) != len(kw["nodes"]):
+            raise WireError("bad-value", "reqs: a node is named twice")
+        if any(len(ln) != len(rq) for ln, rq in zip(kw["lines"], kw["requests"], strict=True)):
+            raise WireError("bad-value", "reqs: a node's 'lines' and 'requests' differ in length")
+        if any(r not in (-1, 0, 1) for rq in kw["requests"] for r in rq):
+            raise WireError("bad-value", "reqs: requests must be -1, 0 or +1")
     if cls is Cost and not all(isinstance(k, str) and isinstance(v, list) and all(isinstance(n, str) for n in v)
                                for k, v in kw["held"].items()):
         raise WireError("field-type", "cost: 'held' must map a tick (str) to a list of node ids")

@@ -37,9 +37,11 @@ class Node(Role):
 
     ROLE = "node"
 
-    def __init__(self, svc: Service, rc: RunConfig, name: str, compiled: bool = False) -> None:
+    def __init__(self, svc: Service, rc: RunConfig, name: str, compiled: bool = False,
+                 batch: RequestBatch | None = None) -> None:
         super().__init__(svc, rc, name, f"node-{name}")
         self.compiled = compiled  # its kernels compiled (a group, which loads numba once for all) or interpreted
+        self.batch = batch  # in a group: its requests go out with the group's, in one message a tick
         self.name = name
         g = self.grid = load_grid(rc.grid_file)
         i = self.i = g.node_index(name)
@@ -238,7 +240,10 @@ class Node(Role):
             svc.route(keys.reward, wire.GlobalReward, "plant", self._on_reward)
         svc.route(keys.ctl, wire.Control, "orchestrator", self._on_ctl)
         svc.watch_members(self._on_member)
-        svc.publisher(keys.req(self.name))
+        if self.batch is None:
+            svc.publisher(keys.req(self.name))
+        else:
+            self.batch.declare(svc)
         svc.publisher(keys.nb(self.name))
         svc.announce()
         if self.exact:
@@ -338,9 +343,12 @@ class Node(Role):
         s_reset = None if o.act_state is None else np.array([[o.act_state]])
         a, v = act_and_value(self.agents, t, s_next, s_reset, o.final)
         if a is not None:
-            req = spaces.requests(self.views, a, self.compiled)[0]
-            self.svc.put(keys.req(self.name), wire.Request(keys.run, t, self.name, lines=self.lines,
-                                                           requests=tuple(req.tolist())))
+            req = wire.Request(keys.run, t, self.name, lines=self.lines,
+                               requests=tuple(spaces.requests(self.views, a, self.compiled)[0].tolist()))
+            if self.batch is None:
+                self.svc.put(keys.req(self.name), req)
+            else:
+                self.batch.add(req)
         v_next = float(v[0, 0])
         if not math.isfinite(v_next):  # cannot happen with range-checked inputs; never let one spread
             raise RunError(f"node {self.name}: its table holds a non-finite value at tick {t}; "
@@ -430,6 +438,51 @@ class Node(Role):
         self.updates += 1
 
 
+class RequestBatch:
+    """The requests of a node group's distributors, sent as one Requests message per tick.
+
+    One sample instead of one per distributor: the plant's receiving thread and the group's puts cost
+    per sample, not per byte. Sent once every distributor has asked, or when the group's inbox runs
+    dry (serve_group's idle), so a distributor that lags never holds the others' requests back.
+    """
+
+    def __init__(self, group: str, size: int) -> None:
+        self.group, self.size = group, size
+        self.pending: dict[int, dict[str, wire.Request]] = {}  # tick -> sender -> its request
+        self._svc: Service | None = None
+
+    def declare(self, svc: Service) -> None:
+        """Publish through the first service of the group that starts (its publisher, declared now)."""
+        if self._svc is None:
+            self._svc = svc
+            svc.publisher(svc.keys.reqs(self.group))
+
+    def add(self, req: wire.Request) -> None:
+        """Queue a distributor's request; send the tick's once all are in.
+
+        A second request of one distributor for one tick (it went back, say, to a plant restarted)
+        goes after the first, as its own message would have: what is queued is sent first.
+        """
+        if req.sender in self.pending.get(req.tick, ()):
+            self.flush()
+        got = self.pending.setdefault(req.tick, {})
+        got[req.sender] = req
+        if len(got) == self.size:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send every queued request, a message per tick."""
+        if not self.pending or self._svc is None:
+            return
+        keys, pending = self._svc.keys, self.pending
+        self.pending = {}
+        for tick in sorted(pending):
+            got = list(pending[tick].values())
+            self._svc.put(keys.reqs(self.group), wire.Requests(
+                keys.run, tick, self.group, nodes=tuple(m.sender for m in got),
+                lines=tuple(m.lines for m in got), requests=tuple(m.requests for m in got)))
+
+
 def _reward(m: wire.Neighbour | None) -> float:
     """A neighbour's reward term (0 when absent: its weight is 0 then)."""
     return 0.0 if m is None or m.reward is None else m.reward
@@ -450,8 +503,10 @@ def main(tc: TransportConfig, rc: RunConfig, names: list[str]) -> int:
         warm_kernels()
     except Stop:
         return 0
-    return serve_group(lambda svc, name: Node(svc, rc, name, compiled=True), tc, rc, "node", names,
-                       f"node-{names[0]}-{names[-1]}")
+    group = f"{names[0]}-{names[-1]}"
+    batch = RequestBatch(group, len(names))
+    return serve_group(lambda svc, name: Node(svc, rc, name, compiled=True, batch=batch), tc, rc, "node", names,
+                       f"node-{group}", idle=batch.flush)
 
 
 def warm_kernels() -> None:

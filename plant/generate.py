@@ -231,11 +231,23 @@ def set_scarcity(doc: dict, spec: GridSpec) -> dict:
     top = int(np.argmax(v_city))
     u = _uniforms(spec, 3, g.n_city)
     margin = MARGIN[0] + (MARGIN[1] - MARGIN[0]) * u
-    want = np.floor(v_city * (1.0 - margin) * 10.0) / 10.0
+    want = [_round_down(x) for x in (v_city * (1.0 - margin)).tolist()]
     want[top] = math.ceil((v_city[top] + SHORT_VOLT) * 10.0) / 10.0
-    for c, w in zip(doc["cities"], want.tolist(), strict=True):
+    for c, w in zip(doc["cities"], want, strict=True):
         c["v_des_volt"] = w
     return doc
+
+
+def _round_down(volt: float) -> float:
+    """A desired voltage at or below `volt`: to 0.1 V, or to 3 significant digits where that would be 0.
+
+    The far cities of a long chain get a few tens of mV at all-minimum; they must still want some.
+    """
+    tenths = math.floor(volt * 10.0) / 10.0
+    if tenths > 0 or volt <= 0:
+        return tenths
+    digits = 2 - math.floor(math.log10(volt))
+    return math.floor(volt * 10.0**digits) / 10.0**digits
 
 
 @dataclass(frozen=True)

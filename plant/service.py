@@ -135,6 +135,10 @@ class Plant(Role):
         else:
             self.reqs[m.sender] = m
 
+    def _on_requests(self, m: wire.Requests, key: str) -> None:
+        for req in m.entries():  # a node group's: each as if that node had sent it
+            self._on_request(req, key)
+
     # ---- publishing ----------------------------------------------------------------------------
     def _publish(self, tick: int, s_next: np.ndarray, s_act: np.ndarray | None, r: np.ndarray | None,
                  v_bus: np.ndarray, level: np.ndarray) -> None:
@@ -232,6 +236,7 @@ class Plant(Role):
         """
         svc, keys = self.svc, self.keys
         svc.route(keys.req("*"), wire.Request, "@key", self._on_request)
+        svc.route(keys.reqs("*"), wire.Requests, "@key", self._on_requests)
         svc.route(keys.ctl, wire.Control, "orchestrator", self._on_ctl)
         svc.watch_members(self._on_member)
         for name in self.names:

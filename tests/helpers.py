@@ -273,6 +273,7 @@ def forgeries(run: str) -> list[tuple[str, bytes]]:
            "reward": 0.0, "final": False, "v_own_volt": 1.0, "lines": [[0, 1.0, 0]]}
     req = {"v": 1, "k": "req", "run": run, "tick": 5, "from": "D0", "lines": [0], "requests": [1]}
     log = {"v": 1, "k": "log", "run": run, "tick": 0, "from": "D3", "event": "ready", "data": {}}
+    reqs = {"v": 1, "k": "reqs", "run": run, "tick": 5, "from": "G", "nodes": ["D0"], "lines": [[0]], "requests": [[1]]}
     rnd = np.random.default_rng(3)
     payloads = [
         rnd.bytes(64), b"\x00\xff garbage", pack([1, 2, 3]), pack({"v": 99, "k": "nb"}),
@@ -284,8 +285,12 @@ def forgeries(run: str) -> list[tuple[str, bytes]]:
         pack({**req, "from": "D1"}), pack({**req, "tick": 10**9}), pack({**log, "data": {"b": b"x"}}),
         pack({**log, "data": nested(1000)}), pack({**log, "data": {"digest": "0" * 16, "instance": "x"}}),
         pack({**log, "event": "bye", "from": "plant", "data": {}}),
+        pack(reqs), pack({**reqs, "tick": 10**9}), pack({**reqs, "from": "D0"}), pack({**reqs, "requests": [[7]]}),
+        pack({**reqs, "nodes": ["D0", "D0"], "lines": [[0], [0]], "requests": [[1], [1]]}),
+        pack({**reqs, "nodes": ["X9"], "tick": 10**9}),
     ]
-    targets = [keys.obs("D1"), keys.nb("D1"), keys.nb("D2"), keys.req("D0"), keys.req("D1"), keys.ctl, keys.cost,
+    targets = [keys.obs("D1"), keys.nb("D1"), keys.nb("D2"), keys.req("D0"), keys.req("D1"), keys.reqs("G"), keys.ctl,
+               keys.cost,
                keys.reward, keys.log("node", "D3"), keys.log("plant", "plant")]
     too_big = b"\x00" * (1 << 20 | 1)
     # Every payload on every key, and the 1 MiB one once per round on a key of its own.

@@ -63,6 +63,18 @@ def test_a_generated_grid_is_scarce_as_the_hand_made_ones_are():
     assert lv.max() == 5 and (lv > 0).sum() >= 1
 
 
+def test_the_far_cities_of_a_long_chain_want_a_voltage_too():
+    """64 distributors in a chain leave the far cities a few mV at all-minimum: they want a little less, not 0."""
+    doc = generate_doc(GridSpec(family="chain", distributors=64, seed=0))
+    _, g, b = generate(GridSpec(family="chain", distributors=64, seed=0), restarts=0)
+    v = physics.solve(physics.circuit(g), np.zeros((1, g.n_lines), dtype=np.int64))[0][g.n_dist : g.n_unknown]
+    want = g.city_v_des_volt
+    assert v.min() < 0.05  # the case: to 0.1 V these would want 0 V, which no grid file may say
+    assert (want > 0).all() and (want <= v).sum() == g.n_city - 1  # all but the one city short
+    assert np.all(want[v < 0.1] >= 0.9 * v[v < 0.1] * (1 - 0.08))  # 3 significant digits, rounded down
+    assert len(doc["cities"]) == 64 and SHORT_VOLT <= b.all_min < SHORT_VOLT + 0.11
+
+
 def test_city_share_and_providers():
     doc = generate_doc(GridSpec(family="tree", distributors=30, providers=3, city_share=0.5, seed=5))
     assert len(doc["cities"]) == 15 and len(doc["providers"]) == 3

@@ -12,11 +12,18 @@ import time
 
 import pytest
 
-from apps.launcher import AUTO_NODES_PER_PROCESS, MESH_MAX_DISTRIBUTORS, node_groups
+from apps.launcher import (
+    AUTO_NODES_PER_PROCESS,
+    AUTO_SOLO_MAX_DISTRIBUTORS,
+    MESH_MAX_NODE_PROCESSES,
+    node_groups,
+    topology_of,
+)
 from dvf import wire
 from dvf.service import SHARED, Group, Hub, Service
 from dvf.signals import Stop, install_signal_handlers
 from dvf.transport import TransportConfig, free_tcp_endpoint, open_session
+from node_agent.service import RequestBatch
 from plant.generate import GridSpec, generate
 from plant.grid import load_grid
 from tests.helpers import (
@@ -70,8 +77,67 @@ def test_distributors_are_grouped_in_the_order_given():
     assert node_groups(names, 3) == [["D0", "D1", "D2"], ["D3", "D4", "D5"], ["D6"]]
     assert node_groups(names, 1) == [[n] for n in names]
     assert node_groups(names, 0) == [[n] for n in names]  # auto: small grids keep a process per distributor
-    many = [f"D{i}" for i in range(MESH_MAX_DISTRIBUTORS + 1)]
+    many = [f"D{i}" for i in range(AUTO_SOLO_MAX_DISTRIBUTORS + 1)]
     assert [len(g) for g in node_groups(many, 0)] == [AUTO_NODES_PER_PROCESS, 1]
+
+
+def test_auto_topology_is_a_mesh_of_a_few_node_groups_and_a_router_for_many_processes(tmp_path):
+    text, _, _ = generate(GridSpec(family="chain", distributors=64, seed=0), restarts=0)
+    (tmp_path / "chain64.toml").write_text(text)
+    grid = str(tmp_path / "chain64.toml")
+    assert topology_of("B", "auto") == "mesh"  # 4 processes of one distributor
+    assert topology_of(grid, "auto") == "mesh"  # 4 groups of 16
+    assert topology_of(grid, "auto", 64 // MESH_MAX_NODE_PROCESSES) == "mesh"
+    assert topology_of(grid, "auto", 64 // MESH_MAX_NODE_PROCESSES - 1) == "router"  # 22 processes
+    assert topology_of(grid, "auto", 1) == "router"  # 64 processes
+    assert topology_of(grid, "router") == "router" and topology_of("B", "mesh", 1) == "mesh"
+
+
+class _Wire:
+    """A stand-in service that records what is put."""
+
+    keys = wire.Keys("r")
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[str, wire.Msg]] = []
+        self.declared: list[str] = []
+
+    def publisher(self, key: str) -> None:
+        self.declared.append(key)
+
+    def put(self, key: str, msg: wire.Msg) -> None:
+        self.sent.append((key, wire.decode(wire.encode(msg), "r")))  # what the plant would get
+
+
+def test_a_group_sends_its_requests_of_a_tick_in_one_message_once_all_are_in_or_when_idle():
+    batch, svc, other = RequestBatch("D0-D2", 3), _Wire(), _Wire()
+    batch.declare(svc)
+    batch.declare(other)  # the first service of the group publishes for all
+    assert svc.declared == ["dvf/r/reqs/D0-D2"] and other.declared == []
+
+    def req(node: str, tick: int, r: int = 1) -> wire.Request:
+        return wire.Request("r", tick, node, lines=(int(node[1:]),), requests=(r,))
+
+    batch.add(req("D1", 4))
+    batch.add(req("D0", 4))
+    assert svc.sent == []
+    batch.add(req("D2", 4))  # the last of the group: sent at once
+    assert [(k, m.tick, m.sender) for k, m in svc.sent] == [("dvf/r/reqs/D0-D2", 4, "D0-D2")]
+    assert svc.sent[0][1].entries() == [req("D1", 4), req("D0", 4), req("D2", 4)]
+
+    svc.sent.clear()
+    batch.add(req("D0", 6))  # one ahead, one behind: idle sends both, a message each, in tick order
+    batch.add(req("D2", 5))
+    batch.flush()
+    assert [(m.tick, m.nodes) for _, m in svc.sent] == [(5, ("D2",)), (6, ("D0",))]
+    batch.flush()
+    assert len(svc.sent) == 2  # nothing queued, nothing sent
+
+    svc.sent.clear()
+    batch.add(req("D1", 7, 1))
+    batch.add(req("D1", 7, -1))  # the same distributor and tick again: the first goes out first
+    batch.flush()
+    assert [m.entries() for _, m in svc.sent] == [[req("D1", 7, 1)], [req("D1", 7, -1)]]
 
 
 @pytest.mark.timeout(300)

@@ -477,6 +477,22 @@ def test_malformed_overrides_are_config_errors(sets):
         parse_overrides([*sets, "protocol.learn_steps=10"])
 
 
+def test_a_groups_requests_decode_to_the_requests_of_its_nodes_and_malformed_ones_are_refused():
+    good = {"v": 1, "k": "reqs", "run": RUN, "tick": 7, "from": "D0-D1", "nodes": ["D0", "D1"],
+            "lines": [[0, 1], [2]], "requests": [[1, -1], [0]]}
+    m = wire.decode(msgpack.packb(good), RUN, wire.Requests)
+    assert m.entries() == [wire.Request(RUN, 7, "D0", lines=(0, 1), requests=(1, -1)),
+                           wire.Request(RUN, 7, "D1", lines=(2,), requests=(0,))]
+    assert wire.decode(wire.encode(m), RUN) == m
+    for bad, reason in (({"nodes": ["D0"]}, "bad-value"), ({"nodes": ["D0", "D0"]}, "bad-value"),
+                        ({"requests": [[1], [0]]}, "bad-value"), ({"requests": [[1, 2], [0]]}, "bad-value"),
+                        ({"lines": [[0, 1.5], [2]]}, "field-type"), ({"lines": [0, [2]]}, "field-type"),
+                        ({"nodes": [1, "D1"]}, "field-type")):
+        with pytest.raises(wire.WireError) as e:
+            wire.decode(msgpack.packb({**good, **bad}), RUN)
+        assert e.value.reason == reason, bad
+
+
 def test_wire_schema_must_be_the_integer_one():
     """Finding 9: v 1.0 and v true equal 1 in Python but are no schema version; reasons are named."""
     good = {"v": 1, "k": "nb", "run": RUN, "tick": 1, "from": "D1", "value": -1.0, "reward": None}
