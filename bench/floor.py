@@ -7,7 +7,8 @@ distributor answers each observation with a request and a neighbour message and 
 neighbours' messages, as `dvf up` does, with the same sessions, publishers and receive path
 (dvf.service), but no decoding, learning or physics. With --nodes-per-process K the distributors
 run K to a process on one session, each with its own subscriptions and token, and the group sends
-its distributors' requests of a tick as one message, as node groups do (and the real run is `dvf up
+its distributors' requests of a tick as one message and gets their observations as one, as node
+groups do (and the real run is `dvf up
 --nodes-per-process K`); each K in the list is measured in turn. Its
 tick rate is the ceiling any implementation of the design reaches on this machine with
 zenoh-python in that layout; the real run's rate
@@ -51,9 +52,11 @@ def node(endpoint: str, grid: str, names: list[str], ticks: int) -> None:
             for j in nbrs[n]:
                 svc.subscribe(f"floor/nb/{j}", f"nb/{n}")
             pubs[n] = svc.publisher(f"floor/req/{n}"), svc.publisher(f"floor/nb/{n}")
-        # A group sends its distributors' requests of a tick as one message (node_agent.RequestBatch):
-        # once all have asked, or when its inbox runs dry.
+        # A group sends its distributors' requests of a tick as one message (node_agent.GroupBatch):
+        # once all have asked, or when its inbox runs dry; their observations come as one message too.
         batch_pub = svc.publisher(f"floor/req/{names[0]}-{names[-1]}") if len(names) > 1 else None
+        if batch_pub is not None:
+            svc.subscribe(f"floor/obs/{names[0]}-{names[-1]}", "obs/*")
         asked: dict[int, int] = {}  # tick -> requests queued
         svc.watch_liveliness(svc.keys.alive_all)
         tokens = [svc.session.liveliness().declare_token(svc.keys.alive("node", n, svc.instance)) for n in names]
@@ -96,8 +99,9 @@ def node(endpoint: str, grid: str, names: list[str], ticks: int) -> None:
                 seen[n][k] = seen[n].get(k, 0) + 1
                 advance(n)
             elif kind == "obs":
-                early[n] += 1
-                advance(n)
+                for m in names if n == "*" else (n,):
+                    early[m] += 1
+                    advance(m)
             elif item.tag == "alive" and not item.delete:
                 live.add(item.key.split("/")[4])
 
@@ -138,9 +142,10 @@ def plant(grid: str, ticks: int, per_process: int) -> dict:
     with Service(TransportConfig(listen=(ep,)), "floor", "plant", "plant") as svc:
         svc.subscribe("floor/req/*", "req")
         svc.watch_liveliness(svc.keys.alive_all)
-        pubs = [svc.publisher(f"floor/obs/{d}") for d in g.distributors]
-        svc.announce()
         groups = grid_groups(g, per_process)
+        # One observation message per group (the plant's obss), one per lone distributor.
+        pubs = [svc.publisher(f"floor/obs/{ds[0]}-{ds[-1]}" if len(ds) > 1 else f"floor/obs/{ds[0]}") for ds in groups]
+        svc.announce()
         kids = [subprocess.Popen([sys.executable, __file__, "--node", ep, "--grid", grid, "--id", ",".join(ds),
                                   "--ticks", str(ticks)], stdout=subprocess.PIPE, text=True) for ds in groups]
         alive: set[str] = set()
@@ -162,7 +167,7 @@ def plant(grid: str, ticks: int, per_process: int) -> dict:
             for p in pubs:
                 p.put(body)
             got = 0
-            while got < len(pubs):
+            while got < g.n_dist:
                 item = svc.get(30.0)
                 if item is None:
                     raise SystemExit(f"a request of tick {t} never came")
@@ -202,6 +207,7 @@ def main() -> None:
         node(a.node, a.grid, a.id.split(","), a.ticks)
         return
     for grid in a.grid.split(","):
+        grid = str(Path(grid).resolve()) if Path(grid).is_file() else grid  # the real run starts in the project
         for k in (int(x) for x in a.nodes_per_process.split(",")):
             _compare(grid, a.ticks, k, a.no_real)
 

@@ -115,7 +115,7 @@ def distributed_point(grid: Path, topology: str, per_process: int, ticks: int, o
     pss = [m[1] for role, m in rss if role == "node" and m is not None]
     plant_mem = next((m for role, m in rss if role == "plant"), None)
     degree_sum = sum(len(x) for x in g.neighbours)
-    requests = sum(1 if len(x) > 1 else len(x) for x in groups)
+    batches = len(groups)  # a lone node's obs and req, or a group's obss and reqs
     return {"n": g.n_dist, "topology": topology, "layout": f"{max(len(x) for x in groups)} per process",
             "node_processes": len(groups), "mib_per_distributor": sum(pss) / g.n_dist if pss else None,
             "startup_s": first, "ticks_per_s": summary["ticks_per_second"],
@@ -123,9 +123,9 @@ def distributed_point(grid: Path, topology: str, per_process: int, ticks: int, o
             "node_rss_mib_max": max(nodes) if nodes else None, "node_rss_mib_median": float(np.median(nodes))
             if nodes else None, "node_pss_mib_max": max(pss) if pss else None,
             "plant_rss_mib": None if plant_mem is None else plant_mem[0],
-            # per tick: an obs to each node, a value from each node and a request from each lone node or one
-            # from each group (RequestBatch); deliveries count each neighbour that receives a value
-            "messages_per_tick": 2 * g.n_dist + requests, "deliveries_per_tick": g.n_dist + requests + degree_sum}
+            # per tick: a value from each node, and an obs to and a request from each lone node or one of each
+            # for each group (GroupBatch); deliveries count each neighbour that receives a value
+            "messages_per_tick": g.n_dist + 2 * batches, "deliveries_per_tick": 2 * batches + degree_sum}
 
 
 def plot(engine: list[dict], dist: list[dict], path: Path) -> None:

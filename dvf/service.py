@@ -84,6 +84,8 @@ class Hub:
     def __init__(self, session: zenoh.Session, inbox: queue.SimpleQueue[Item]) -> None:
         self.session, self.inbox = session, inbox
         self.targets: dict[str, list[tuple[int, str]]] = {}  # key -> (owner, tag) of each service routing it
+        # key -> (kind, sender, node -> owner) of a batch: a message whose entries go to the services of their nodes
+        self.batches: dict[str, tuple[type[wire.Msg], str, dict[str, int]]] = {}
         self._local: dict[str, list[tuple[int, str]]] = {}  # put key -> the targets whose keys it matches
         self._entities: list = []
 
@@ -97,6 +99,17 @@ class Hub:
                 key, zenoh.handlers.Callback(cb, indirect=False), allowed_origin=zenoh.Locality.REMOTE))
         targets.append((owner, tag))
         self._local.clear()
+
+    def subscribe_batch(self, key: str, kind: type[wire.Msg], sender: str, owners: dict[str, int]) -> None:
+        """Hand each entry of the `kind` messages from `sender` on `key` to the service `owners` names for its node.
+
+        `kind` has entries() -> [(node, message)]; `owners` may grow after this (the group's nodes start in turn).
+        """
+        if key not in self.batches:
+            self.batches[key] = (kind, sender, owners)
+            cb = functools.partial(_on_sample, self.inbox, key, SHARED)
+            self._entities.append(self.session.declare_subscriber(
+                key, zenoh.handlers.Callback(cb, indirect=False), allowed_origin=zenoh.Locality.REMOTE))
 
     def deliver_local(self, key: str, msg: wire.Msg) -> None:
         """Hand a message a service of the group put on `key` to every service that routes a matching key."""
@@ -652,6 +665,10 @@ class Group:
 
     def _fan_out(self, item: Item) -> None:
         """A sample of a shared subscription, decoded once, to each role whose service routes its key."""
+        batch = self.hub.batches.get(item.tag)
+        if batch is not None:
+            self._fan_out_entries(item, *batch)
+            return
         decoded: dict[type[wire.Msg], wire.Msg | wire.WireError] = {}
         for owner, tag in self.hub.targets.get(item.tag, ()):
             if owner not in self.steps:
@@ -668,6 +685,31 @@ class Group:
                 svc.bad[m.reason] += 1  # as if each had its own copy, as it would in a process of its own
             else:
                 self._dispatch(Item(tag, item.key, b"", False, owner, m))
+
+    def _fan_out_entries(self, item: Item, kind: type[wire.Msg], sender: str, owners: dict[str, int]) -> None:
+        """A batch (Hub.subscribe_batch), decoded once: each entry to its node's role, as if it had come alone.
+
+        A batch that breaks the contract is counted by every role it is for.
+        """
+        live = [k for k in owners.values() if k in self.steps]
+        if not live:
+            return
+        svc = self.services[live[0]]
+        try:
+            m = wire.decode(item.payload, svc.keys.run, kind)
+            reason = None if m.sender == sender else "spoof"
+        except wire.WireError as e:
+            reason = e.reason
+        if reason is not None:
+            for k in live:
+                self.services[k].bad[reason] += 1
+            return
+        for node, entry in m.entries():
+            k = owners.get(node)
+            if k is None:
+                svc.bad["unknown-node"] += 1
+            elif k in self.steps:
+                self._dispatch(Item(entry.KIND, item.key, b"", False, k, entry))
 
     def _expire(self) -> None:
         """Resume every role whose wait has run out."""

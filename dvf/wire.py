@@ -66,6 +66,10 @@ class Keys:
         """Node -> plant: the node's resistance requests, every tick."""
         return f"{self.base}/req/{node}"
 
+    def obss(self, group: str) -> str:
+        """Plant -> node group: the observations of the group's distributors at one tick, in one message."""
+        return f"{self.base}/obss/{group}"
+
     def reqs(self, group: str) -> str:
         """Node group -> plant: the requests of a group's distributors at one tick, in one message."""
         return f"{self.base}/reqs/{group}"
@@ -181,6 +185,33 @@ class Requests(Msg):
 
 
 @dataclass(frozen=True)
+class Observations(Msg):
+    """Plant -> node group: the Obs of ``tick`` of each of ``nodes``, in one message.
+
+    Entry k is node ``nodes[k]``'s Obs: ``states[k]``, ``act_states[k]``, ``rewards[k]``,
+    ``v_own_volt[k]``, ``lines[k]``; ``act_states`` and ``rewards`` are null when they are for every
+    node (no episode reset; tick 0), and ``final`` is the tick's.
+    """
+
+    KIND: ClassVar[str] = "obss"
+    nodes: tuple[str, ...]
+    states: tuple[int, ...]
+    act_states: tuple[int, ...] | None
+    rewards: tuple[float, ...] | None
+    final: bool
+    v_own_volt: tuple[float, ...]
+    lines: tuple[tuple[tuple[int, float, int], ...], ...]
+
+    def entries(self) -> list[tuple[str, Obs]]:
+        """(node, its Obs) of every entry."""
+        acts, rewards = self.act_states, self.rewards
+        return [(n, Obs(self.run, self.tick, self.sender, state=self.states[k],
+                        act_state=None if acts is None else acts[k], reward=None if rewards is None else rewards[k],
+                        final=self.final, v_own_volt=self.v_own_volt[k], lines=self.lines[k]))
+                for k, n in enumerate(self.nodes)]
+
+
+@dataclass(frozen=True)
 class GlobalReward(Msg):
     """Plant -> all: R = sum_i R_i of the transition into the state of ``tick``."""
 
@@ -225,8 +256,8 @@ class Log(Msg):
     data: dict
 
 
-KINDS: dict[str, type[Msg]] = {c.KIND: c for c in (Obs, Neighbour, Request, Requests, GlobalReward, Cost, Control,
-                                                    Log)}
+KINDS: dict[str, type[Msg]] = {c.KIND: c for c in (Obs, Observations, Neighbour, Request, Requests, GlobalReward,
+                                                    Cost, Control, Log)}
 CONTROL_COMMANDS = ("start", "grant", "stop", "resend", "hold", "rollback", "go")
 
 _HEADER = {"run", "tick", "sender"}
@@ -306,6 +337,13 @@ def _lines(v: Any) -> Any:
     return tuple(out)
 
 
+def _line_rows(v: Any) -> Any:
+    if not _sequence(v):
+        return _BAD
+    out = tuple(_lines(x) for x in v)
+    return _BAD if _BAD in out else out
+
+
 # annotation -> (decoder, what a value must be)
 _DECODERS: dict[str, tuple[Any, str]] = {
     "int": (_int, "int"),
@@ -318,6 +356,7 @@ _DECODERS: dict[str, tuple[Any, str]] = {
     "tuple[str, ...]": (_strs, "a list of str"),
     "tuple[tuple[int, ...], ...]": (_int_rows, "a list of lists of int"),
     "tuple[tuple[int, float, int], ...]": (_lines, "a list of [line, finite volt, level]"),
+    "tuple[tuple[tuple[int, float, int], ...], ...]": (_line_rows, "a list of lists of [line, finite volt, level]"),
 }
 # (name, optional, decoder, what it must be) of each kind's body fields.
 _FIELDS: dict[type[Msg], tuple[tuple[str, bool, Any, str], ...]] = {
@@ -358,6 +397,13 @@ def _check_body(cls: type[Msg], kw: dict[str, Any]) -> None:
             raise WireError("bad-value", "reqs: a node's 'lines' and 'requests' differ in length")
         if any(r not in (-1, 0, 1) for rq in kw["requests"] for r in rq):
             raise WireError("bad-value", "reqs: requests must be -1, 0 or +1")
+    if cls is Observations:
+        n = len(kw["nodes"])
+        if len(set(kw["nodes"])) != n:
+            raise WireError("bad-value", "obss: a node is named twice")
+        if any(kw[f] is not None and len(kw[f]) != n for f in ("states", "act_states", "rewards", "v_own_volt",
+                                                                "lines")):
+            raise WireError("bad-value", "obss: the per-node fields differ in length from 'nodes'")
     if cls is Cost and not all(isinstance(k, str) and isinstance(v, list) and all(isinstance(n, str) for n in v)
                                for k, v in kw["held"].items()):
         raise WireError("field-type", "cost: 'held' must map a tick (str) to a list of node ids")

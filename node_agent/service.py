@@ -38,10 +38,10 @@ class Node(Role):
     ROLE = "node"
 
     def __init__(self, svc: Service, rc: RunConfig, name: str, compiled: bool = False,
-                 batch: RequestBatch | None = None) -> None:
+                 batch: GroupBatch | None = None) -> None:
         super().__init__(svc, rc, name, f"node-{name}")
         self.compiled = compiled  # its kernels compiled (a group, which loads numba once for all) or interpreted
-        self.batch = batch  # in a group: its requests go out with the group's, in one message a tick
+        self.batch = batch  # in a group: its requests and observations go with the group's, a message a tick
         self.name = name
         g = self.grid = load_grid(rc.grid_file)
         i = self.i = g.node_index(name)
@@ -243,7 +243,7 @@ class Node(Role):
         if self.batch is None:
             svc.publisher(keys.req(self.name))
         else:
-            self.batch.declare(svc)
+            self.batch.declare(svc, self.name)
         svc.publisher(keys.nb(self.name))
         svc.announce()
         if self.exact:
@@ -438,24 +438,30 @@ class Node(Role):
         self.updates += 1
 
 
-class RequestBatch:
-    """The requests of a node group's distributors, sent as one Requests message per tick.
+class GroupBatch:
+    """A node group's messages of a tick as one: its distributors' requests (reqs) and observations (obss).
 
-    One sample instead of one per distributor: the plant's receiving thread and the group's puts cost
-    per sample, not per byte. Sent once every distributor has asked, or when the group's inbox runs
-    dry (serve_group's idle), so a distributor that lags never holds the others' requests back.
+    One sample instead of one per distributor: receiving (a Zenoh thread into Python) and putting cost
+    per sample, not per byte. The requests go once every distributor has asked, or when the group's
+    inbox runs dry (serve_group's idle), so a distributor that lags never holds the others' back. The
+    plant sends the next observations of the distributors whose requests came so in one obss, which
+    the group's hub hands out to each (Hub.subscribe_batch); every other one comes on its own key.
     """
 
     def __init__(self, group: str, size: int) -> None:
         self.group, self.size = group, size
         self.pending: dict[int, dict[str, wire.Request]] = {}  # tick -> sender -> its request
+        self.owners: dict[str, int] = {}  # distributor -> its service in the group (for the obss)
         self._svc: Service | None = None
 
-    def declare(self, svc: Service) -> None:
-        """Publish through the first service of the group that starts (its publisher, declared now)."""
+    def declare(self, svc: Service, name: str) -> None:
+        """Called by each distributor's start (after its routes): the batch's publisher and subscriber, once."""
+        self.owners[name] = svc.owner
         if self._svc is None:
             self._svc = svc
             svc.publisher(svc.keys.reqs(self.group))
+            if svc.hub is not None:
+                svc.hub.subscribe_batch(svc.keys.obss(self.group), wire.Observations, "plant", self.owners)
 
     def add(self, req: wire.Request) -> None:
         """Queue a distributor's request; send the tick's once all are in.
@@ -504,7 +510,7 @@ def main(tc: TransportConfig, rc: RunConfig, names: list[str]) -> int:
     except Stop:
         return 0
     group = f"{names[0]}-{names[-1]}"
-    batch = RequestBatch(group, len(names))
+    batch = GroupBatch(group, len(names))
     return serve_group(lambda svc, name: Node(svc, rc, name, compiled=True, batch=batch), tc, rc, "node", names,
                        f"node-{group}", idle=batch.flush)
 

@@ -94,6 +94,9 @@ class Plant(Role):
         self.costs = CostOutbox(svc)
         self.snap: tuple | None = None
         self.reqs: dict[str, wire.Request] = {}
+        # node -> the group whose reqs brought its request this tick: its next observation goes in that
+        # group's obss; a node with none (a lone node, one that missed the tick) gets its own obs.
+        self.via: dict[str, str] = {}
         self.t = -1  # the tick whose requests are being collected
         self.t0 = 0
         self.stamps = np.zeros(self.timeline.total + 1)
@@ -138,6 +141,8 @@ class Plant(Role):
     def _on_requests(self, m: wire.Requests, key: str) -> None:
         for req in m.entries():  # a node group's: each as if that node had sent it
             self._on_request(req, key)
+            if self.reqs.get(req.sender) is req:
+                self.via[req.sender] = m.sender
 
     # ---- publishing ----------------------------------------------------------------------------
     def _publish(self, tick: int, s_next: np.ndarray, s_act: np.ndarray | None, r: np.ndarray | None,
@@ -155,12 +160,24 @@ class Plant(Role):
         states, own_v = s_next.tolist(), v_bus.tolist()
         acts = None if s_act is None else s_act.tolist()
         rs = None if r is None else r[0].tolist()
+        groups: dict[str, list[int]] = {}
         for i, name in enumerate(self.names):
+            if (group := self.via.get(name)) is not None:
+                groups.setdefault(group, []).append(i)
+                continue
             lo, hi = bounds[i], bounds[i + 1]
             self.svc.put(self.keys.obs(name), wire.Obs(
                 run, tick, "plant", state=states[i], act_state=None if acts is None else acts[i],
                 reward=None if rs is None else rs[i], final=final, v_own_volt=own_v[i],
                 lines=tuple(zip(ids[lo:hi], other_v[lo:hi], levels[lo:hi], strict=True))))
+        for group, idx in groups.items():
+            self.svc.put(self.keys.obss(group), wire.Observations(
+                run, tick, "plant", nodes=tuple(self.names[i] for i in idx), states=tuple(states[i] for i in idx),
+                act_states=None if acts is None else tuple(acts[i] for i in idx),
+                rewards=None if rs is None else tuple(rs[i] for i in idx), final=final,
+                v_own_volt=tuple(own_v[i] for i in idx),
+                lines=tuple(tuple(zip(ids[bounds[i]:bounds[i + 1]], other_v[bounds[i]:bounds[i + 1]],
+                                      levels[bounds[i]:bounds[i + 1]], strict=True)) for i in idx)))
 
     # ---- checkpoints -----------------------------------------------------------------------------
     def _snapshot(self, tick: int, s_next: np.ndarray, s_act: np.ndarray | None, r: np.ndarray | None,
@@ -195,6 +212,7 @@ class Plant(Role):
 
     def rollback_to(self, tick: int) -> None:
         """Back to snapshot `tick` (0: the first reset); its observations go out again at the go."""
+        self.via = {}  # each node's own obs, until its request of the tick comes again
         if tick == 0:
             self.sim.reset(0)
             self.costs.rewind(0, [], resend_from=self.costs.resend_from)
@@ -263,7 +281,7 @@ class Plant(Role):
 
     def _collect(self, t: int) -> bool:
         """Gather tick t's requests until all expected are in (or the tick timeout passes) and it is granted."""
-        self.t, self.reqs = t, {}
+        self.t, self.reqs, self.via = t, {}, {}
         deadline = time.monotonic() + self.rc.tick_timeout_s
         if self.exact:  # every node's request, however long it takes: a node that is gone is recovered
             deadline = time.monotonic() + self.rc.give_up_s

@@ -23,7 +23,7 @@ from dvf import wire
 from dvf.service import SHARED, Group, Hub, Service
 from dvf.signals import Stop, install_signal_handlers
 from dvf.transport import TransportConfig, free_tcp_endpoint, open_session
-from node_agent.service import RequestBatch
+from node_agent.service import GroupBatch
 from plant.generate import GridSpec, generate
 from plant.grid import load_grid
 from tests.helpers import (
@@ -97,6 +97,8 @@ class _Wire:
     """A stand-in service that records what is put."""
 
     keys = wire.Keys("r")
+    hub = None
+    owner = 0
 
     def __init__(self) -> None:
         self.sent: list[tuple[str, wire.Msg]] = []
@@ -110,9 +112,9 @@ class _Wire:
 
 
 def test_a_group_sends_its_requests_of_a_tick_in_one_message_once_all_are_in_or_when_idle():
-    batch, svc, other = RequestBatch("D0-D2", 3), _Wire(), _Wire()
-    batch.declare(svc)
-    batch.declare(other)  # the first service of the group publishes for all
+    batch, svc, other = GroupBatch("D0-D2", 3), _Wire(), _Wire()
+    batch.declare(svc, "D0")
+    batch.declare(other, "D1")  # the first service of the group publishes for all
     assert svc.declared == ["dvf/r/reqs/D0-D2"] and other.declared == []
 
     def req(node: str, tick: int, r: int = 1) -> wire.Request:
@@ -244,6 +246,10 @@ def test_a_group_hears_each_key_once_and_hands_its_own_messages_over_in_process(
             b_got = lambda m, k: got[1].append(m)  # noqa: E731
             b.route(keys.nb("X"), wire.Neighbour, "@key", b_got)  # the same key again
             b.route(keys.nb("A"), wire.Neighbour, "@key", b_got)  # a key of the group
+            obs: dict[int, list] = {0: [], 1: []}
+            for k, svc in enumerate((a, b)):
+                svc.route(keys.obs("AB"[k]), wire.Obs, "plant", lambda m, key, k=k: obs[k].append(m))
+            hub.subscribe_batch(keys.obss("G"), wire.Observations, "plant", {"A": 0, "B": 1})
             a.announce()
             assert wait_until(lambda: outside.pump(0.01) or outside.members.alive("node/A"), 20), "never linked"
             group = Group(inbox, [a, b], [], hub)
@@ -268,6 +274,23 @@ def test_a_group_hears_each_key_once_and_hands_its_own_messages_over_in_process(
             outside.publisher(keys.nb("X")).put(b"junk")  # untrusted: counted by each service that routes it
             group._fan_out(inbox.get(timeout=10))
             assert a.bad["garbage"] == 1 and b.bad["garbage"] == 1 and len(got[0]) == 1
+
+            # A batch of observations: each entry to its node's route, as if it had come on the node's own key.
+            batch = wire.Observations("hub", 5, "plant", nodes=("B", "A", "Z"), states=(1, 2, 3), act_states=None,
+                                      rewards=(-0.5, -1.0, 0.0), final=False, v_own_volt=(9.0, 8.0, 7.0),
+                                      lines=(((1, 9.5, 2),), ((0, 8.5, 1),), ()))
+            entries = dict(batch.entries())
+            outside.put(keys.obss("G"), batch)
+            item = inbox.get(timeout=10)
+            assert item.owner == SHARED and inbox.empty()
+            group._fan_out(item)
+            assert obs == {0: [entries["A"]], 1: [entries["B"]]} and a.bad["unknown-node"] == 1  # Z is in no group
+            outside.put(keys.obss("G"), wire.Observations(**{**batch.__dict__, "sender": "X"}))  # not the plant
+            group._fan_out(inbox.get(timeout=10))
+            outside.publisher(keys.obss("G")).put(b"junk")
+            group._fan_out(inbox.get(timeout=10))
+            assert [a.bad["spoof"], b.bad["spoof"], a.bad["garbage"], b.bad["garbage"]] == [1, 1, 2, 2]
+            assert len(obs[0]) == len(obs[1]) == 1
         finally:
             for svc in (a, b):
                 svc.__exit__(None, None, None)

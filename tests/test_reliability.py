@@ -688,6 +688,37 @@ def test_the_plant_sends_the_last_cost_only_after_the_last_observations():
     assert sorted(sent[:-1]) == sorted(plant.keys.obs(n) for n in plant.names)
 
 
+def test_the_plant_sends_a_groups_next_observations_in_one_message_and_the_others_alone():
+    """The nodes whose requests came in a group's reqs get their next obs in its obss, the same obs entry by entry."""
+    rc = run_config()
+    plant = Plant(offline("plant", "plant", rc), rc)
+    sent: list[tuple[str, wire.Msg]] = []
+    plant.svc.put = lambda key, msg: sent.append((key, msg))
+    plant.sim.reset(0)
+    plant.t, plant.reqs, plant.via = 0, {}, {}
+    names = list(plant.names)
+    group = names[1:3]
+    lines = [tuple(int(plant.grid.line_ids[k]) for k in plant.sim.views.line[plant.node_views[plant.index[n]]])
+             for n in group]
+    plant._on_requests(wire.Requests(rc.run_id, 0, "G", nodes=tuple(group), lines=tuple(lines),
+                                     requests=tuple((0,) * len(ln) for ln in lines)), plant.keys.reqs("G"))
+    assert sorted(plant.reqs) == sorted(group) and plant.via == dict.fromkeys(group, "G")
+    args = (1, plant.sim.node_states[0], None, plant.sim.rewards, plant.sim.v_bus[0], plant.sim.level[0])
+    plant._publish(*args)
+    batched = [m for k, m in sent if k == plant.keys.obss("G")]
+    assert len(batched) == 1 and batched[0].nodes == tuple(group)
+    alone_keys = sorted(plant.keys.obs(n) for n in names[:1] + names[3:])
+    assert sorted(k for k, _ in sent if k != plant.keys.obss("G")) == alone_keys
+    alone = dict(sent)
+    sent.clear()
+    plant.via = {}  # as a lone node's: every obs on its own key
+    plant._publish(*args)
+    each = dict(sent)
+    assert {k: alone[k] for k in alone if k != plant.keys.obss("G")} == {k: each[k] for k in alone if k in each}
+    assert dict(batched[0].entries()) == {n: each[plant.keys.obs(n)] for n in group}
+    assert wire.decode(wire.encode(batched[0]), rc.run_id) == batched[0]
+
+
 def test_a_stop_before_the_last_terms_does_not_cut_the_last_update_short(tmp_path):
     """The orchestrator's stop may overtake the neighbours' last values: the last update waits for them."""
     rc = run_config(tick_timeout_s=30.0)
