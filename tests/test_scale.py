@@ -38,7 +38,7 @@ def test_a_64_distributor_feeder_distributed_equals_the_engine(tmp_path):
     path.write_text(text)
     s = _up_equals_engine(str(path), tmp_path / "up", 400, 100)
     assert len(s["nodes"]) == 64
-    assert (tmp_path / "up" / "logs" / "router-router.log").exists()  # auto chose the router topology
+    assert not (tmp_path / "up" / "logs" / "router-router.log").exists()  # auto: a peer mesh of four groups
     groups = grid_groups(g, 0)  # auto: four node processes of 16, in depth-first order
     assert len(groups) == 4
     assert sorted(p.name for p in (tmp_path / "up" / "logs").glob("node-*.log")) == sorted(
