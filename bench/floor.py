@@ -8,8 +8,8 @@ neighbours' messages, as `dvf up` does, with the same sessions, publishers and r
 (dvf.service), but no decoding, learning or physics. With --nodes-per-process K the distributors
 run K to a process on one session, each with its own subscriptions and token, and the group sends
 its distributors' requests of a tick as one message and gets their observations as one, as node
-groups do (and the real run is `dvf up
---nodes-per-process K`); each K in the list is measured in turn. Its
+groups do (and the real run is `dvf up --nodes-per-process K`); each K in the list is measured in
+turn. Its
 tick rate is the ceiling any implementation of the design reaches on this machine with
 zenoh-python in that layout; the real run's rate
 is printed beside it, from a `dvf up` of the same length, with each process's CPU per tick (start-up
@@ -107,10 +107,11 @@ def node(endpoint: str, grid: str, names: list[str], ticks: int) -> None:
 
         def pump(done) -> bool:
             while not done():
-                item = svc.get(0.0)
-                if item is None and asked:
-                    flush()
-                item = item or svc.get(30.0)
+                item = svc.get(0.0) if asked else None  # a group's queued requests go when its inbox is dry
+                if item is None:
+                    if asked:
+                        flush()
+                    item = svc.get(30.0)
                 if item is None:
                     return False
                 take(item)

@@ -94,11 +94,15 @@ class Hub:
         targets = self.targets.get(key)
         if targets is None:
             targets = self.targets[key] = []
-            cb = functools.partial(_on_sample, self.inbox, key, SHARED)
-            self._entities.append(self.session.declare_subscriber(
-                key, zenoh.handlers.Callback(cb, indirect=False), allowed_origin=zenoh.Locality.REMOTE))
+            self._declare(key)
         targets.append((owner, tag))
         self._local.clear()
+
+    def _declare(self, key: str) -> None:
+        """The one subscriber of a key: its samples enqueued under the key as tag, for Group._fan_out."""
+        cb = functools.partial(_on_sample, self.inbox, key, SHARED)
+        self._entities.append(self.session.declare_subscriber(
+            key, zenoh.handlers.Callback(cb, indirect=False), allowed_origin=zenoh.Locality.REMOTE))
 
     def subscribe_batch(self, key: str, kind: type[wire.Msg], sender: str, owners: dict[str, int]) -> None:
         """Hand each entry of the `kind` messages from `sender` on `key` to the service `owners` names for its node.
@@ -107,9 +111,7 @@ class Hub:
         """
         if key not in self.batches:
             self.batches[key] = (kind, sender, owners)
-            cb = functools.partial(_on_sample, self.inbox, key, SHARED)
-            self._entities.append(self.session.declare_subscriber(
-                key, zenoh.handlers.Callback(cb, indirect=False), allowed_origin=zenoh.Locality.REMOTE))
+            self._declare(key)
 
     def deliver_local(self, key: str, msg: wire.Msg) -> None:
         """Hand a message a service of the group put on `key` to every service that routes a matching key."""

@@ -316,13 +316,6 @@ def _strs(v: Any) -> Any:
     return tuple(v) if _sequence(v) and all(type(x) is str for x in v) else _BAD
 
 
-def _int_rows(v: Any) -> Any:
-    if not _sequence(v):
-        return _BAD
-    out = tuple(_ints(x) for x in v)
-    return _BAD if _BAD in out else out
-
-
 def _lines(v: Any) -> Any:
     if not _sequence(v):
         return _BAD
@@ -337,11 +330,14 @@ def _lines(v: Any) -> Any:
     return tuple(out)
 
 
-def _line_rows(v: Any) -> Any:
-    if not _sequence(v):
-        return _BAD
-    out = tuple(_lines(x) for x in v)
-    return _BAD if _BAD in out else out
+def _rows(decode_row):
+    """A decoder of a list whose every item `decode_row` decodes (one row per node of a batch)."""
+    def rows(v: Any) -> Any:
+        if not _sequence(v):
+            return _BAD
+        out = tuple(decode_row(x) for x in v)
+        return _BAD if _BAD in out else out
+    return rows
 
 
 # annotation -> (decoder, what a value must be)
@@ -354,9 +350,9 @@ _DECODERS: dict[str, tuple[Any, str]] = {
     "tuple[int, ...]": (_ints, "a list of int"),
     "tuple[float, ...]": (_floats, "a list of finite numbers"),
     "tuple[str, ...]": (_strs, "a list of str"),
-    "tuple[tuple[int, ...], ...]": (_int_rows, "a list of lists of int"),
+    "tuple[tuple[int, ...], ...]": (_rows(_ints), "a list of lists of int"),
     "tuple[tuple[int, float, int], ...]": (_lines, "a list of [line, finite volt, level]"),
-    "tuple[tuple[tuple[int, float, int], ...], ...]": (_line_rows, "a list of lists of [line, finite volt, level]"),
+    "tuple[tuple[tuple[int, float, int], ...], ...]": (_rows(_lines), "a list of lists of [line, finite volt, level]"),
 }
 # (name, optional, decoder, what it must be) of each kind's body fields.
 _FIELDS: dict[type[Msg], tuple[tuple[str, bool, Any, str], ...]] = {
@@ -393,10 +389,8 @@ def _check_body(cls: type[Msg], kw: dict[str, Any]) -> None:
             raise WireError("bad-value", "reqs: 'nodes', 'lines' and 'requests' differ in length")
         if len(set(kw["nodes"])) != len(kw["nodes"]):
             raise WireError("bad-value", "reqs: a node is named twice")
-        if any(len(ln) != len(rq) for ln, rq in zip(kw["lines"], kw["requests"], strict=True)):
-            raise WireError("bad-value", "reqs: a node's 'lines' and 'requests' differ in length")
-        if any(r not in (-1, 0, 1) for rq in kw["requests"] for r in rq):
-            raise WireError("bad-value", "reqs: requests must be -1, 0 or +1")
+        for ln, rq in zip(kw["lines"], kw["requests"], strict=True):
+            _check_body(Request, {"lines": ln, "requests": rq})  # each entry as its node's own req
     if cls is Observations:
         n = len(kw["nodes"])
         if len(set(kw["nodes"])) != n:

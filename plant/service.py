@@ -160,24 +160,25 @@ class Plant(Role):
         states, own_v = s_next.tolist(), v_bus.tolist()
         acts = None if s_act is None else s_act.tolist()
         rs = None if r is None else r[0].tolist()
+
+        def lines(i: int) -> tuple:
+            lo, hi = bounds[i], bounds[i + 1]
+            return tuple(zip(ids[lo:hi], other_v[lo:hi], levels[lo:hi], strict=True))
+
         groups: dict[str, list[int]] = {}
         for i, name in enumerate(self.names):
             if (group := self.via.get(name)) is not None:
                 groups.setdefault(group, []).append(i)
                 continue
-            lo, hi = bounds[i], bounds[i + 1]
             self.svc.put(self.keys.obs(name), wire.Obs(
                 run, tick, "plant", state=states[i], act_state=None if acts is None else acts[i],
-                reward=None if rs is None else rs[i], final=final, v_own_volt=own_v[i],
-                lines=tuple(zip(ids[lo:hi], other_v[lo:hi], levels[lo:hi], strict=True))))
+                reward=None if rs is None else rs[i], final=final, v_own_volt=own_v[i], lines=lines(i)))
         for group, idx in groups.items():
             self.svc.put(self.keys.obss(group), wire.Observations(
                 run, tick, "plant", nodes=tuple(self.names[i] for i in idx), states=tuple(states[i] for i in idx),
                 act_states=None if acts is None else tuple(acts[i] for i in idx),
                 rewards=None if rs is None else tuple(rs[i] for i in idx), final=final,
-                v_own_volt=tuple(own_v[i] for i in idx),
-                lines=tuple(tuple(zip(ids[bounds[i]:bounds[i + 1]], other_v[bounds[i]:bounds[i + 1]],
-                                      levels[bounds[i]:bounds[i + 1]], strict=True)) for i in idx)))
+                v_own_volt=tuple(own_v[i] for i in idx), lines=tuple(lines(i) for i in idx)))
 
     # ---- checkpoints -----------------------------------------------------------------------------
     def _snapshot(self, tick: int, s_next: np.ndarray, s_act: np.ndarray | None, r: np.ndarray | None,
