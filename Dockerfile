@@ -17,7 +17,7 @@ COPY studies ./studies
 COPY apps ./apps
 COPY configs ./configs
 # A venv: Debian's python3 refuses system-wide pip installs (PEP 668); the slim image does not care.
-# The plant and node groups (dvf node --id D0,D1) run their kernels compiled (dvf/kernel.py): compile them
+# The plant runs its kernels compiled (dvf/kernel.py; nodes run them interpreted): compile them
 # here (from /, so that the installed modules are the ones compiled), into a cache the image keeps: a plant
 # container then starts in about 0.5 s instead of compiling for some 4 s.
 ENV PATH=/opt/venv/bin:$PATH DVF_CONFIG_DIR=/opt/dvf/configs NUMBA_CACHE_DIR=/opt/dvf/numba-cache
@@ -26,8 +26,7 @@ RUN python3 -m venv /opt/venv \
       /opt/venv/bin/pip install --no-cache-dir --no-index --find-links wheelhouse dvf; \
     else /opt/venv/bin/pip install --no-cache-dir .; fi \
  && /opt/venv/bin/python -c "import dvf, zenoh" && rm -rf wheelhouse \
- && (cd / && /opt/venv/bin/python -c "from plant.sim import warm_kernels; warm_kernels(); \
-      import node_agent.service as n; n.warm_kernels()") \
+ && (cd / && /opt/venv/bin/python -c "from plant.sim import warm_kernels; warm_kernels()") \
  && chown -R dvf /opt/dvf/numba-cache
 USER dvf
 CMD ["dvf", "--help"]

@@ -77,7 +77,7 @@ def memory_mib(pid: int) -> tuple[float, float] | None:
 
 
 def distributed_point(grid: Path, topology: str, per_process: int, ticks: int, out: Path) -> dict:
-    """One `dvf up`: launch to first tick, ticks/s, tick percentiles, per-process RSS mid-run."""
+    """One `dvf up`: launch to first tick, ticks/s, tick percentiles, per-process peak RSS and mid-run PSS."""
     from apps.launcher import grid_groups
     from plant.grid import load_grid
 
@@ -111,7 +111,9 @@ def distributed_point(grid: Path, topology: str, per_process: int, ticks: int, o
     if p.returncode != 0:
         raise SystemExit(f"dvf up of {grid} ({topology}) failed: {err.strip().splitlines()[-1:]}")
     summary = json.loads((run / "summary.json").read_text())
-    nodes = [m[0] for role, m in rss if role == "node" and m is not None]
+    # Each process's peak RSS over the whole run, from its bye (every distributor of a group reports its process's).
+    peaks = summary.get("rss_mib", {})
+    nodes = [peaks[f"node/{names[0]}"] for names in groups if peaks.get(f"node/{names[0]}") is not None]
     pss = [m[1] for role, m in rss if role == "node" and m is not None]
     plant_mem = next((m for role, m in rss if role == "plant"), None)
     degree_sum = sum(len(x) for x in g.neighbours)
@@ -122,7 +124,7 @@ def distributed_point(grid: Path, topology: str, per_process: int, ticks: int, o
             "p50_us": summary["tick_us"]["p50"], "p99_us": summary["tick_us"]["p99"],
             "node_rss_mib_max": max(nodes) if nodes else None, "node_rss_mib_median": float(np.median(nodes))
             if nodes else None, "node_pss_mib_max": max(pss) if pss else None,
-            "plant_rss_mib": None if plant_mem is None else plant_mem[0],
+            "plant_rss_mib": peaks.get("plant/plant", None if plant_mem is None else plant_mem[0]),
             # per tick: a value from each node, and an obs to and a request from each lone node or one of each
             # for each group (GroupBatch); deliveries count each neighbour that receives a value
             "messages_per_tick": g.n_dist + 2 * batches, "deliveries_per_tick": 2 * batches + degree_sum}
@@ -210,8 +212,8 @@ def main() -> int:
                 dist.append(d)
                 print(f"dvf up  {d['n']:>4} distributors, {topo:>6}, {d['node_processes']:>3} node processes "
                       f"({d['layout']}): first tick {d['startup_s']:.1f} s after launch, {d['ticks_per_s']} ticks/s, "
-                      f"tick p50 {d['p50_us']:.0f} us p99 {d['p99_us']:.0f} us, node process RSS median "
-                      f"{d['node_rss_mib_median']:.0f} max {d['node_rss_mib_max']:.0f} MiB (PSS max "
+                      f"tick p50 {d['p50_us']:.0f} us p99 {d['p99_us']:.0f} us, node process peak RSS median "
+                      f"{d['node_rss_mib_median']:.0f} max {d['node_rss_mib_max']:.0f} MiB (mid-run PSS max "
                       f"{d['node_pss_mib_max']:.0f} MiB, {d['mib_per_distributor']:.0f} MiB of PSS per distributor), "
                       f"plant {d['plant_rss_mib']:.0f} MiB, "
                       f"{d['messages_per_tick']} messages ({d['deliveries_per_tick']} deliveries) per tick", flush=True)

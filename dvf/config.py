@@ -148,6 +148,10 @@ class LearningConfig:
     # MiB of float32 entries one distributor's dense Q table may take; a bigger one (or tables of a batch
     # that would not fit in memory) makes the tables sparse: rows stored once visited, same results [choice]
     table_budget_mib: float = 64.0
+    # The same for a distributed node's own table (dvf node, dvf up): a dense table's memory grows by a
+    # 4 KiB page for each state first visited (a row is 4 bytes per action), a sparse one by its row, so a
+    # node process keeps all but small tables sparse; the same results either way [choice]
+    node_table_budget_mib: float = 1.0
     # Ablations of what the paper leaves open (docs/study.md); the defaults are the reading of docs/model.md.
     q_init: float = 0.0  # value of every Q entry before its first update, in reward units (V) [choice]
     q_first_update: str = "average"  # average: like any update; replace: Q[s, a] <- its first target [choice]

@@ -58,7 +58,9 @@ class TabularAgents:
     rows written so far. Both give the same actions, values and updates, bit for bit.
     """
 
-    def __init__(self, n_states, n_actions, node_ids, trials, timeline: Timeline, compiled: bool | None = None) -> None:
+    def __init__(self, n_states, n_actions, node_ids, trials, timeline: Timeline, compiled: bool | None = None,
+                 budget_mib: float | None = None) -> None:
+        """`budget_mib`: a distributor's dense table beyond it goes sparse (default learning.table_budget_mib)."""
         entries = [int(s) * int(a) for s, a in zip(n_states, n_actions, strict=True)]
         self.layout = ql.table_layout(n_states, n_actions)
         self.trials = np.asarray(trials, dtype=np.int64)
@@ -69,7 +71,7 @@ class TabularAgents:
         self.q: np.ndarray | None = None
         self.updated: np.ndarray | None = None  # (B, entries) bool, only for learning.q_first_update = "replace"
         lr = timeline.learning
-        if wants_sparse(entries, self.trials.size, lr.table_budget_mib):
+        if wants_sparse(entries, self.trials.size, lr.table_budget_mib if budget_mib is None else budget_mib):
             if lr.q_first_update != "average":
                 raise DvfError(f"learning.q_first_update = {lr.q_first_update!r} needs dense tables, and these "
                                f"({max(entries):,} entries per node) are sparse; use it on smaller grids")
@@ -86,7 +88,8 @@ class TabularAgents:
                              self.node_ids[None, None, :])
         self._u_t0, self._u = -1, np.empty((0,))
         # Sparse: the states of the last two acts and their rows (an act comes before the update of the one before).
-        self._acted: list[tuple[np.ndarray, np.ndarray]] = []
+        # With the rows the store held then: if it holds no more, a state absent then is absent still.
+        self._acted: list[tuple[np.ndarray, np.ndarray, int]] = []
 
     def _draws(self, tick: int) -> np.ndarray:
         """(3, B, N) uniforms of tick; drawn for a block of ticks at once since they are pure."""
@@ -105,7 +108,7 @@ class TabularAgents:
         if self.sparse is not None:
             # The rows of s are kept for the update of the transition from s (learn), which comes next.
             ids = self.sparse.find(ql.row_keys(self.layout, np.ascontiguousarray(s, dtype=np.int64)))
-            self._acted = [*self._acted[-1:], (s, ids)]
+            self._acted = [*self._acted[-1:], (s, ids, self.sparse.n)]
             return ql.sparse_act(self.sparse, self.layout, s, eps, u[0], u[1], u[2], self.compiled, ids)
         return ql.act(self.q, self.layout, s, eps, u[0], u[1], u[2], self.compiled)
 
@@ -127,14 +130,26 @@ class TabularAgents:
         return {"q": self.q} if self.updated is None else {"q": self.q, "updated": self.updated}
 
     def load_tables(self, arrays: dict[str, np.ndarray]) -> None:
-        """Back to tables saved by table_arrays (CheckpointError-free: the caller checked the names)."""
+        """Back to tables saved by table_arrays (CheckpointError-free: the caller checked the names).
+
+        Sparse tables also take dense ones (`q` of the right shape: a run saved with a bigger budget).
+        """
         if self.sparse is None:
             pages.assign(self.q, arrays["q"])
             if self.updated is not None:
                 pages.assign(self.updated, arrays["updated"])
         else:
-            self.sparse.load(arrays)
+            self.sparse.load(arrays if "keys" in arrays else ql.rows_of_dense(self.layout, arrays["q"],
+                                                                            self.sparse.fill))
             self._acted = []
+
+    def accepts(self, arrays: dict[str, np.ndarray]) -> bool:
+        """Whether load_tables can take these arrays (a checkpoint's): its own storage, or dense ones of its shape."""
+        if self.sparse is None:
+            return all(k in arrays and arrays[k].shape == v for k, v in self.table_shapes().items())
+        if "keys" in arrays:
+            return all(k in arrays for k in ("ids", "rows"))
+        return "q" in arrays and arrays["q"].shape == (self.trials.size, self.layout.total)
 
     def reset_tables(self) -> None:
         """All entries back to their initial value (learning.q_init)."""
@@ -190,7 +205,8 @@ class TabularAgents:
             value_term = np.zeros_like(value_term)  # learning.episode_end = "terminal"
         target = ql.td_target(reward_term, value_term, self.timeline.learning.gamma)
         if self.sparse is not None:
-            acted = next((ids for s_acted, ids in self._acted if s_acted is s), None)
-            ql.sparse_update(self.sparse, self.layout, s, a, target, self.timeline.alpha(tick), self.compiled, acted)
+            ids, n_then = next(((ids, n) for s_acted, ids, n in self._acted if s_acted is s), (None, 0))
+            ql.sparse_update(self.sparse, self.layout, s, a, target, self.timeline.alpha(tick), self.compiled, ids,
+                             n_then)
         else:
             ql.update(self.q, self.layout, s, a, target, self.timeline.alpha(tick), self.updated, self.compiled)

@@ -121,8 +121,17 @@ def act(q: np.ndarray, layout: TableLayout, s: np.ndarray, epsilon: float, u_exp
     otherwise it takes the ``floor(u_tie * n)``-th of its n tied best actions.
     """
     s = np.ascontiguousarray(s, dtype=np.int64)
-    return _act(q, _NO_ROWS, s, layout.offset, layout.n_actions, np.float32(0.0), float(epsilon), u_explore,
-                u_action, u_tie, compiled=compiled_for(s.shape[0], compiled))
+    compiled = compiled_for(s.shape[0], compiled)
+    return _act(_entries(q, compiled), _NO_ROWS, s, layout.offset, layout.n_actions, np.float32(0.0),
+                float(epsilon), u_explore, u_action, u_tie, compiled=compiled)
+
+
+def _entries(table: np.ndarray, compiled: bool) -> np.ndarray | memoryview:
+    """The table as _act reads it: the array compiled, a memoryview interpreted (Python floats, the same values).
+
+    A memoryview's items are read about twice as fast as numpy scalars.
+    """
+    return table if compiled else memoryview(table)
 
 
 def state_values(q: np.ndarray, layout: TableLayout, s: np.ndarray, compiled: bool | None = None) -> np.ndarray:
@@ -322,12 +331,13 @@ class SparseRows:
 
     def _alloc_slots(self, capacity: int) -> None:
         self.bits = int(capacity).bit_length() - 1
+        self._shift = np.uint64(64 - self.bits)
         self.slot_key = np.full(1 << self.bits, -1, dtype=np.int64)  # -1: empty (keys are >= 0)
         self.slot_row = np.zeros(1 << self.bits, dtype=np.int64)
 
     def _home(self, keys: np.ndarray) -> np.ndarray:
         """Each key's first slot (Fibonacci hashing; numpy's uint64 arrays wrap without a warning)."""
-        return ((keys.astype(np.uint64) * self._MUL) >> np.uint64(64 - self.bits)).astype(np.int64)
+        return ((keys.astype(np.uint64) * self._MUL) >> self._shift).astype(np.int64)
 
     def find(self, keys: np.ndarray) -> np.ndarray:
         """Row of each key (any shape), -1 where none was written."""
@@ -358,21 +368,26 @@ class SparseRows:
         keys, col, values = keys.reshape(-1), col.reshape(-1), values.reshape(-1)
         ids = self.find(keys) if ids is None else ids.reshape(-1).copy()
         new = ids < 0
-        if new.any():
-            n_new = int(new.sum())
-            self._reserve(self.n + n_new)
-            if self.fill != 0:  # a fresh map reads 0
-                self.rows[self.n : self.n + n_new] = self.fill  # new rows read as the fill until written
-            if 2 * (self.n + n_new) > self.slot_key.size:  # keep the hash at most half full
-                old_k, old_r = self.slot_key, self.slot_row
-                used = old_k >= 0
-                self._alloc_slots(1 << max(self.bits + 1, (4 * (self.n + n_new)).bit_length()))
-                self._insert(old_k[used], old_r[used])
-            new_ids = np.arange(self.n, self.n + n_new, dtype=np.int64)
-            self._insert(keys[new], new_ids)
-            self.n += n_new
-            ids[new] = new_ids
+        if np.count_nonzero(new):
+            ids[new] = self.allocate(keys[new])
         self.rows[ids, col] = values
+
+    def allocate(self, keys: np.ndarray) -> np.ndarray:
+        """Rows for new (absent, distinct) keys, each reading as the fill until written; their ids."""
+        keys = keys.reshape(-1)
+        n_new = keys.size
+        self._reserve(self.n + n_new)
+        if self.fill != 0:  # a fresh map reads 0
+            self.rows[self.n : self.n + n_new] = self.fill
+        if 2 * (self.n + n_new) > self.slot_key.size:  # keep the hash at most half full
+            old_k, old_r = self.slot_key, self.slot_row
+            used = old_k >= 0
+            self._alloc_slots(1 << max(self.bits + 1, (4 * (self.n + n_new)).bit_length()))
+            self._insert(old_k[used], old_r[used])
+        new_ids = np.arange(self.n, self.n + n_new, dtype=np.int64)
+        self._insert(keys, new_ids)
+        self.n += n_new
+        return new_ids
 
     def arrays(self) -> dict[str, np.ndarray]:
         """What a checkpoint keeps: the keys in ascending order, their rows' ids and the rows in use."""
@@ -390,8 +405,30 @@ class SparseRows:
         self._insert(keys, ids)
 
 
+def rows_of_dense(layout: TableLayout, q: np.ndarray, fill: float) -> dict[str, np.ndarray]:
+    """SparseRows.arrays() of dense tables q (B, total): the rows holding an entry other than `fill`.
+
+    The rows left out read as `fill` in the sparse store, as they do here, so learning goes on the same.
+    """
+    keys, rows = [], []
+    for i in range(layout.n_states.size):
+        n_a = int(layout.n_actions[i])
+        lo = int(layout.offset[i])
+        block = q[:, lo : lo + int(layout.n_states[i]) * n_a].reshape(q.shape[0], -1, n_a)
+        run, state = np.nonzero((block != fill).any(axis=2))
+        keys.append(run * layout.states_total + layout.state_offset[i] + state)
+        padded = np.full((run.size, layout.a_max), fill, dtype=np.float32)
+        padded[:, :n_a] = block[run, state]
+        rows.append(padded)
+    key, row = np.concatenate(keys).astype(np.int64), np.concatenate(rows)
+    order = np.argsort(key)
+    return {"keys": key[order], "ids": np.arange(key.size, dtype=np.int64), "rows": row[order]}
+
+
 def row_keys(layout: TableLayout, s: np.ndarray) -> np.ndarray:
     """(B, N) key of each run's node's state row: run * states_total + state_offset + s."""
+    if s.shape[0] == 1:  # run 0 alone (a node process): the same keys without the run term
+        return layout.state_offset + s
     return (np.arange(s.shape[0], dtype=np.int64) * layout.states_total)[:, None] + layout.state_offset + s
 
 
@@ -401,8 +438,9 @@ def sparse_act(store: SparseRows, layout: TableLayout, s: np.ndarray, epsilon: f
     """act() on sparse rows: the same choices and values as the dense table would give (`ids`: s's rows, if found)."""
     s = np.ascontiguousarray(s, dtype=np.int64)
     ids = store.find(row_keys(layout, s)) if ids is None else ids
-    return _act(store.rows, ids, s, layout.offset, layout.n_actions, store.fill, float(epsilon), u_explore,
-                u_action, u_tie, compiled=compiled_for(s.shape[0], compiled))
+    compiled = compiled_for(s.shape[0], compiled)
+    return _act(_entries(store.rows, compiled), ids, s, layout.offset, layout.n_actions, store.fill, float(epsilon),
+                u_explore, u_action, u_tie, compiled=compiled)
 
 
 def sparse_state_values(store: SparseRows, layout: TableLayout, s: np.ndarray,
@@ -414,7 +452,7 @@ def sparse_state_values(store: SparseRows, layout: TableLayout, s: np.ndarray,
 
 @kernel
 def _update_rows(rows, ids, a, target, alpha):
-    """update()'s arithmetic in place on the rows that exist (ids >= 0); the others are left to the caller."""
+    """update()'s arithmetic in place on the rows that exist (ids >= 0; sparse_update gives every one a row)."""
     for b in range(ids.shape[0]):
         for i in range(ids.shape[1]):
             r = ids[b, i]
@@ -423,10 +461,12 @@ def _update_rows(rows, ids, a, target, alpha):
 
 
 def sparse_update(store: SparseRows, layout: TableLayout, s: np.ndarray, a: np.ndarray, target: np.ndarray,
-                  alpha: float, compiled: bool | None = None, ids: np.ndarray | None = None) -> None:
+                  alpha: float, compiled: bool | None = None, ids: np.ndarray | None = None,
+                  rows_then: int = 0) -> None:
     """update() on sparse rows, with the dense update's arithmetic (an unwritten row reads as the fill).
 
-    `ids`: s's rows as found earlier (when acting from s); those absent then are looked up again.
+    `ids`: s's rows as found earlier (when acting from s), when the store held `rows_then` rows; those
+    absent then are looked up again, unless the store has gained no row since.
     """
     keys = row_keys(layout, s)
     if ids is None:
@@ -434,12 +474,11 @@ def sparse_update(store: SparseRows, layout: TableLayout, s: np.ndarray, a: np.n
     else:
         ids = ids.copy()  # a row found stays where it is; one absent then may have been written since
         absent = ids < 0
-        if absent.any():
+        if store.n != rows_then and np.count_nonzero(absent):
             ids[absent] = store.find(keys[absent])
+    new = ids < 0
+    if np.count_nonzero(new):  # their rows read as the fill, as an unwritten dense entry does
+        ids[new] = store.allocate(keys[new])
     a = np.ascontiguousarray(a, dtype=np.int64)
     target = np.ascontiguousarray(target, dtype=np.float64)
     _update_rows(store.rows, ids, a, target, float(alpha), compiled=compiled_for(ids.shape[0], compiled))
-    new = ids < 0
-    if new.any():
-        q_sa = np.float64(store.fill)
-        store.write(keys[new], a[new], ((1.0 - alpha) * q_sa + alpha * target[new]).astype(np.float32), ids[new])

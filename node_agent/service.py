@@ -5,15 +5,14 @@ from __future__ import annotations
 import functools
 import math
 import time
-from dataclasses import replace
 
 import numpy as np
 
 from dvf import wire
+from dvf.checkpoint import FIX_MISMATCH, CheckpointError
 from dvf.config import RunConfig
 from dvf.membership import Change
 from dvf.service import HELLO_EVERY_S, Role, RunError, Service, Steps, serve, serve_group
-from dvf.signals import Stop, install_signal_handlers
 from dvf.ticks import Timeline, act_and_value
 from dvf.transport import TransportConfig
 from node_agent import qlearning as ql
@@ -37,20 +36,22 @@ class Node(Role):
 
     ROLE = "node"
 
-    def __init__(self, svc: Service, rc: RunConfig, name: str, compiled: bool = False,
-                 batch: GroupBatch | None = None) -> None:
+    def __init__(self, svc: Service, rc: RunConfig, name: str, batch: GroupBatch | None = None) -> None:
         super().__init__(svc, rc, name, f"node-{name}")
-        self.compiled = compiled  # its kernels compiled (a group, which loads numba once for all) or interpreted
+        self.compiled = False  # a batch of one: its kernels interpreted, in a group too (main)
         self.batch = batch  # in a group: its requests and observations go with the group's, a message a tick
         self.name = name
+        self.req_key, self.nb_key = self.keys.req(name), self.keys.nb(name)
         g = self.grid = load_grid(rc.grid_file)
         i = self.i = g.node_index(name)
         self.n = g.n_dist
         self.timeline = Timeline(rc.experiment.protocol, rc.experiment.learning)
         self.neighbours = tuple(g.distributors[j] for j in g.neighbours[i])
+        self.index = {j: g.node_index(j) for j in self.neighbours}  # neighbour -> distributor index
         self.views = spaces.view_index(g).select(np.array([i]))
         self.lines = tuple(int(g.line_ids[li]) for li in self.views.line)
-        self.agents = TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], [rc.trial], self.timeline, compiled)
+        self.agents = TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], [rc.trial], self.timeline, False,
+                                    budget_mib=rc.experiment.learning.node_table_budget_mib)
         self.need_r, self.need_v = needs_neighbours(rc.algorithm)
         self.n_states = int(g.n_states[i])
         self.outages = topology.for_grid(g, rc.experiment.outages)
@@ -76,6 +77,8 @@ class Node(Role):
         # Exact recovery restores at the orchestrator's rollback instead, from a snapshot every process holds.
         got = None if self.exact else self.ckpt.load(shapes=self.agents.table_shapes())
         if got is not None:
+            if not self.agents.accepts(got[0]):
+                raise CheckpointError(f"checkpoint {self.ckpt.path}: holds no table of {name}'s shape; {FIX_MISMATCH}")
             self.agents.load_tables(got[0])
             self.restored_tick = int(got[1]["tick"])
             self.updates = int(got[1].get("updates", 0))
@@ -346,14 +349,14 @@ class Node(Role):
             req = wire.Request(keys.run, t, self.name, lines=self.lines,
                                requests=tuple(spaces.requests(self.views, a, self.compiled)[0].tolist()))
             if self.batch is None:
-                self.svc.put(keys.req(self.name), req)
+                self.svc.put(self.req_key, req)
             else:
                 self.batch.add(req)
         v_next = float(v[0, 0])
         if not math.isfinite(v_next):  # cannot happen with range-checked inputs; never let one spread
             raise RunError(f"node {self.name}: its table holds a non-finite value at tick {t}; "
                            f"delete its checkpoint and start it again")
-        self.svc.put(keys.nb(self.name), wire.Neighbour(keys.run, t, self.name, value=v_next, reward=o.reward))
+        self.svc.put(self.nb_key, wire.Neighbour(keys.run, t, self.name, value=v_next, reward=o.reward))
         return (s_next if s_reset is None else s_reset), a, v_next
 
     def ticks(self) -> Steps:
@@ -398,11 +401,11 @@ class Node(Role):
             rows = self._rows[reported] = tuple(self._columns(w) for w in pair)
         return rows
 
-    def _columns(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _columns(self, w: np.ndarray) -> tuple[tuple[int, ...], np.ndarray]:
         cols = np.arange(self.n) if self.n < SPARSE_WEIGHTS_MIN_DIST else np.flatnonzero(w)
         if cols.size == 0:
             cols = np.array([self.i])
-        return cols, np.ascontiguousarray(w[cols][None, None, :])
+        return tuple(cols.tolist()), np.ascontiguousarray(w[cols][None, None, :], dtype=np.float64)
 
     def _learn(self, t: int, r_own: float, v_own: float, final: bool = False) -> Steps:
         """Update Q[x_{t-1}, a_{t-1}] once the neighbour terms of tick t are here (or time out).
@@ -425,7 +428,7 @@ class Node(Role):
         linked = self._linked(t - 1)
         got = {j: m for j, m in self.nb.get(t, {}).items() if j in linked}
         # F over the linked neighbours that reported for this tick (all of them in a clean run).
-        by_index = {self.grid.node_index(j): m for j, m in got.items()}
+        by_index = {self.index[j]: m for j, m in got.items()}
         (r_cols, wr), (v_cols, wv) = self._weight_rows(tuple(sorted(by_index)))
         if self.rc.algorithm == "global":
             reward_term = np.array([[self.grw.pop(t)]])
@@ -497,35 +500,12 @@ def _reward(m: wire.Neighbour | None) -> float:
 def main(tc: TransportConfig, rc: RunConfig, names: list[str]) -> int:
     """Run distributors of a distributed run: one (`dvf node --id D1`) or several in one process (`--id D1,D2`).
 
-    A lone node runs its kernels interpreted (numba's load would double its start-up and memory); a
-    group runs them compiled, which loads numba once for all its nodes and costs each a fraction.
-    It loads them before it is seen: on a busy machine that takes seconds, which the first tick
-    would otherwise wait for, until the plant gave up on the group's requests.
+    Every node runs its kernels interpreted, in a group too: for a batch of one, numba's compiled call
+    saves less than its load costs (its LLVM is about 110 MiB of every process that maps it).
     """
     if len(names) == 1:
         return serve(lambda svc: Node(svc, rc, names[0]), tc, rc, "node", names[0], f"node-{names[0]}")
-    install_signal_handlers()
-    try:
-        warm_kernels()
-    except Stop:
-        return 0
     group = f"{names[0]}-{names[-1]}"
     batch = GroupBatch(group, len(names))
-    return serve_group(lambda svc, name: Node(svc, rc, name, compiled=True, batch=batch), tc, rc, "node", names,
+    return serve_group(lambda svc, name: Node(svc, rc, name, batch=batch), tc, rc, "node", names,
                        f"node-{group}", idle=batch.flush)
-
-
-def warm_kernels() -> None:
-    """Compile (or load from numba's cache) the kernels a group of nodes runs, e.g. while building an image."""
-    from dvf.config import ExperimentConfig
-
-    g, cfg = load_grid("B"), ExperimentConfig()
-    s = np.zeros((1, 1), dtype=np.int64)
-    for budget in (cfg.learning.table_budget_mib, 0.0):  # dense tables, then sparse ones
-        timeline = Timeline(cfg.protocol, replace(cfg.learning, table_budget_mib=budget))
-        agents = TabularAgents(g.n_states[[0]], g.n_actions[[0]], [0], [0], timeline, compiled=True)
-        a, _ = agents.act(1, s)
-        agents.values(s)
-        agents.learn(1, s, a, np.zeros((1, 1)), np.zeros((1, 1)))
-    spaces.requests(spaces.view_index(g).select(np.array([0])), a, compiled=True)
-    ql.weighted_sum(np.ones((1, 1, 2)), np.ones((1, 2)), compiled=True)

@@ -124,7 +124,8 @@ def test_learning_kernels_compiled_equal_interpreted():
 
 
 def test_a_node_process_never_loads_numba():
-    # What a node does each tick (and a plant of one run by default): interpreted kernels, so no LLVM.
+    # What a node does each tick, alone or in a group (and a plant of one run by default): interpreted
+    # kernels, so no LLVM.
     code = """
 import sys
 import numpy as np
@@ -149,6 +150,13 @@ for t in range(50):
     w = (DENSE, np.eye(g.n_dist)[None])
     ag.learn_weighted(t, s, a, w, sim.rewards, w, ag.values(sim.node_states))
     s = sim.node_states
+# A node's own table, sparse (a group's distributor with a big table): interpreted probes and updates.
+one = TabularAgents(g.n_states[[0]], g.n_actions[[0]], [0], [0], Timeline(cfg.protocol, cfg.learning), False,
+                    budget_mib=0.0)
+assert one.sparse is not None
+for t in range(50):
+    a, _ = one.act(t, s[:, :1])
+    one.learn(t, s[:, :1], a, np.ones((1, 1)), np.ones((1, 1)))
 assert "numba" not in sys.modules, "a node's tick loaded numba"
 print("ok")
 """

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from dvf.config import ExperimentConfig, LearningConfig, ProtocolConfig
+from dvf.ticks import Timeline
 from engine.local import LocalEngine, RunSpec
 from node_agent import qlearning as ql
-from node_agent.agent import wants_sparse
+from node_agent.agent import TabularAgents, wants_sparse
 from plant.grid import load_grid
 from tests.helpers import DVF, ROOT, engine_sha256, read_summary, steps_cfg
 
@@ -63,13 +64,52 @@ def test_the_budget_decides():
     assert wants_sparse([5_668_704] * 256, 40, 64.0)  # tables each under budget, but 85 GiB in all
 
 
+def test_a_node_keeps_big_tables_sparse_and_the_paper_grids_dense():
+    budget = LearningConfig().node_table_budget_mib
+    for name in "ABCD":
+        g = load_grid(name)
+        assert not any(wants_sparse([int(n)], 1, budget) for n in g.n_states * g.n_actions)
+    g = load_grid(ROOT / "configs/grids/case33bw.toml")
+    assert int((g.n_states * g.n_actions).max()) == 5_668_704  # 21.6 MiB dense
+    assert wants_sparse([5_668_704], 1, budget)
+
+
+def test_sparse_tables_take_a_dense_checkpoint_and_learn_on_the_same():
+    """A run saved with dense tables, resumed with sparse ones (a smaller budget): the same actions and updates."""
+    g = load_grid("D")
+    cfg = _cfg(400, 0)
+    timeline = Timeline(cfg.protocol, cfg.learning)
+    i = int(np.argmax(g.n_states * g.n_actions))
+    dense, sparse = (TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], [0], timeline, False, budget_mib=b)
+                     for b in (64.0, 0.0))
+    assert dense.sparse is None and sparse.sparse is not None
+    rnd = np.random.default_rng(5)
+    states = rnd.integers(0, g.n_states[i], (400, 1, 1))
+    rewards = rnd.normal(size=(400, 1, 1))
+
+    def step(agents, t):
+        a, v = agents.act(t, states[t])
+        agents.learn(t, states[t], a, rewards[t], v.astype(np.float64))
+        return a, v
+
+    for t in range(200):
+        step(dense, t)
+    assert not sparse.accepts({"q": dense.q[:, :-1]}) and sparse.accepts(dense.table_arrays())
+    sparse.load_tables(dense.table_arrays())
+    assert 0 < sparse.sparse.n < g.n_states[i], "only the rows learned in are stored"
+    for t in range(200, 400):
+        (a1, v1), (a2, v2) = step(dense, t), step(sparse, t)
+        assert np.array_equal(a1, a2) and np.array_equal(v1, v2)
+    assert np.array_equal(dense.q, sparse.dense_tables())
+
+
 @pytest.mark.distributed
 @pytest.mark.timeout(240)
 def test_nodes_with_sparse_tables_give_the_dense_engines_cost_series(tmp_path):
     """Storage is not part of the result: sparse node processes against the dense engine, bit for bit."""
     p = subprocess.run([*DVF, "up", "--grid", "B", "--learn-steps", "1500", "--eval-steps", "300", "--set",
-                        f"learning.table_budget_mib={TINY}", "--out", str(tmp_path)], cwd=ROOT, capture_output=True,
-                       text=True, timeout=200)
+                        f"learning.node_table_budget_mib={TINY}", "--nodes-per-process", "2", "--out", str(tmp_path)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=200)
     assert p.returncode == 0, p.stderr[-2000:]
     assert read_summary(tmp_path)["runs"][0]["cost_series_sha256"] == engine_sha256("B", "dvf", steps_cfg(1500, 300))
 
