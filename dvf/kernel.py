@@ -1,10 +1,10 @@
 """One source per numerical kernel, run compiled by numba for a batch or interpreted for a batch of one.
 
 A kernel is a plain Python function of arrays written with explicit loops. The engine's batches call
-its numba compilation (``@njit(cache=True)``), where the loop costs nothing; a lone node process,
-which steps one run, calls the same source interpreted and never loads numba (whose LLVM adds about
-100 MiB and 0.3 s to a process). The plant process asks for the compiled form of its one run
-(PlantSim), and so does a node group for its nodes (one numba load for all of them).
+its numba compilation (``@njit(cache=True)``), where the loop costs nothing; a node process, which
+steps one run (alone or in a group), calls the same source interpreted and never loads numba (whose
+LLVM adds about 110 MiB and 0.3 s to a process). The plant process asks for the compiled form of its
+one run (PlantSim).
 Both paths do the same IEEE-754 double operations in the same order
 (numba compiles without fast-math, so nothing is fused or reordered): the equality tests between the
 engine and the distributed run check this bit for bit.

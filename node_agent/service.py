@@ -500,8 +500,9 @@ def _reward(m: wire.Neighbour | None) -> float:
 def main(tc: TransportConfig, rc: RunConfig, names: list[str]) -> int:
     """Run distributors of a distributed run: one (`dvf node --id D1`) or several in one process (`--id D1,D2`).
 
-    Every node runs its kernels interpreted, in a group too: for a batch of one, numba's compiled call
-    saves less than its load costs (its LLVM is about 110 MiB of every process that maps it).
+    Every node runs its kernels interpreted, in a group too: compiled (and with dense tables) a group
+    took 10-15 % less CPU, but numba's LLVM is about 110 MiB of every process that maps it (README
+    "Large grids").
     """
     if len(names) == 1:
         return serve(lambda svc: Node(svc, rc, names[0]), tc, rc, "node", names[0], f"node-{names[0]}")
