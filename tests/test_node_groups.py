@@ -156,6 +156,8 @@ def test_groups_of_nodes_learn_exactly_what_the_engine_learns(tmp_path):
     assert summary["held_ticks"] == 0 and not summary["bad_messages"]
     for i in range(8):  # every distributor's table, each in its own name
         assert summary["nodes"][f"D{i}"]["q_sha256"] == node_table_sha(engine, i)
+    # A group never loads numba, whose LLVM alone would put about 110 MiB into its peak RSS (README "Large grids").
+    assert all(summary["rss_mib"][f"node/D{i}"] < 110 for i in range(8)), summary["rss_mib"]
 
 
 ARGS = ("--grid", "B", "--algorithm", "dvf", "--learn-steps", "4000", "--eval-steps", "500",
