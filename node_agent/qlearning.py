@@ -85,15 +85,16 @@ def _act(table, row_id, s, offset, n_actions, fill, epsilon, u_explore, u_action
             if r < 0:  # a sparse row never written: all actions tie at the fill
                 best, greedy = fill, min(int(u_tie[b, i] * n_a), n_a - 1)
             else:
-                # Loops, not array expressions: no temporaries when compiled, and about as fast interpreted.
+                # Loops, not array expressions: no temporaries when compiled. Selects, not branches: compiled,
+                # no misprediction on rows of many ties (1.6x faster), interpreted about 1.4x slower.
                 lo = offset[i] + s[b, i] * n_a if dense else 0
                 best, n_tied, greedy = table[r, lo], 1, 0
                 for k in range(lo + 1, lo + n_a):
                     x = table[r, k]
-                    if x > best:
-                        best, n_tied, greedy = x, 1, k - lo
-                    elif x == best:
-                        n_tied += 1
+                    gt = x > best
+                    n_tied = 1 if gt else n_tied + (x == best)
+                    greedy = k - lo if gt else greedy
+                    best = x if gt else best
                 # The pick among ties only matters when the node does not explore; it starts at the first best.
                 if n_tied > 1 and not explores:
                     pick = min(int(u_tie[b, i] * n_tied), n_tied - 1)
