@@ -66,8 +66,8 @@ def engine_point(grid: str, batch: int, ticks: int) -> dict:
 def memory_mib(pid: int) -> tuple[float, float] | None:
     """(RSS, PSS) of a process now, MiB (None if it is gone).
 
-    PSS splits each shared page among the processes that map it: numba's LLVM library (about 110 MiB,
-    read-only, mapped by every group and the plant) counts once across them, as it is in memory once.
+    PSS splits each shared page among the processes that map it: a shared library mapped by every
+    process (numpy's, zenoh's) counts once across them, as it is in memory once.
     """
     try:
         fields = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines()[1:])

@@ -50,7 +50,7 @@ class Node(Role):
         self.index = {j: g.node_index(j) for j in self.neighbours}  # neighbour -> distributor index
         self.views = spaces.view_index(g).select(np.array([i]))
         self.lines = tuple(int(g.line_ids[li]) for li in self.views.line)
-        self.agents = TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], [rc.trial], self.timeline, False,
+        self.agents = TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], [rc.trial], self.timeline, self.compiled,
                                     budget_mib=rc.experiment.learning.node_table_budget_mib)
         self.need_r, self.need_v = needs_neighbours(rc.algorithm)
         self.n_states = int(g.n_states[i])
@@ -244,10 +244,10 @@ class Node(Role):
         svc.route(keys.ctl, wire.Control, "orchestrator", self._on_ctl)
         svc.watch_members(self._on_member)
         if self.batch is None:
-            svc.publisher(keys.req(self.name))
+            svc.publisher(self.req_key)
         else:
             self.batch.declare(svc, self.name)
-        svc.publisher(keys.nb(self.name))
+        svc.publisher(self.nb_key)
         svc.announce()
         if self.exact:
             # Every neighbour takes part from tick 0 to the end; the run starts by the orchestrator's first
