@@ -213,3 +213,60 @@ class TabularAgents:
                              n_then)
         else:
             ql.update(self.q, self.layout, s, a, target, self.timeline.alpha(tick), self.updated, self.compiled)
+
+
+class OneTable:
+    """The scalar face of a dense 1 x 1 TabularAgents (a node process): ints and floats in and out, no arrays.
+
+    Interpreted numpy costs a microsecond or more per call and per element; a node's tick makes dozens
+    of them. This reads the same table (a float32 memoryview: a store rounds as np.float32 does), takes
+    the same draws and does the same double operations in the same order as the kernels, so the picks,
+    values and updates are the same bits (tests/test_kernels.py checks it against them).
+    """
+
+    def __init__(self, agents: TabularAgents) -> None:
+        if agents.sparse is not None or agents.q is None or agents.q.shape[0] != 1 or agents.layout.n_states.size != 1:
+            raise ValueError("OneTable needs the dense table of one run and one node")
+        self.agents, self.timeline = agents, agents.timeline
+        self.n_a = int(agents.layout.n_actions[0])
+        self.gamma = float(agents.timeline.learning.gamma)
+        self.first = agents.timeline.learning.tie_break == "first"
+        self._q: np.ndarray | None = None
+        self._u_t0, self._u = -1, []
+
+    def _table(self) -> tuple[memoryview, memoryview | None]:
+        """Flat views of the table and its `updated` marks (rebuilt when the agents get new arrays)."""
+        a = self.agents
+        if self._q is not a.q:
+            self._q = a.q
+            self._views = memoryview(a.q.reshape(-1)), None if a.updated is None else memoryview(a.updated.reshape(-1))
+        return self._views
+
+    def _draws(self, tick: int) -> list[float]:
+        """[explore, action, tie] uniforms of tick, the agents' own numbers, a block at a time."""
+        k = tick - self._u_t0
+        if self._u_t0 < 0 or not 0 <= k < len(self._u):
+            self._u_t0, k = tick, 0
+            self._u = rng.uniform_ticks(self.agents._keys, tick, DRAW_BLOCK, False).reshape(DRAW_BLOCK, 3).tolist()
+        return self._u[k]
+
+    def act(self, tick: int, s: int) -> tuple[int, float]:
+        """ql.act for one state: (epsilon-greedy action, V(s))."""
+        u_explore, u_action, u_tie = self._draws(tick)
+        return ql.act_one(self._table()[0], s * self.n_a, self.n_a, u_explore < self.timeline.epsilon(tick),
+                          u_action, 0.0 if self.first else u_tie)
+
+    def values(self, s: int) -> float:
+        """V(s) = max_a Q[s, a]."""
+        lo = s * self.n_a
+        return max(self._table()[0][lo : lo + self.n_a].tolist())
+
+    def learn(self, tick: int, s: int, a: int, reward_term: float, value_term: float) -> None:
+        """TabularAgents.learn of one transition (a no-op in the evaluation phase)."""
+        tl = self.timeline
+        if not tl.learns(tick):
+            return
+        if not tl.bootstraps(tick):
+            value_term = 0.0
+        q, updated = self._table()
+        ql.update_one(q, s * self.n_a + a, reward_term + self.gamma * value_term, tl.alpha(tick), updated)

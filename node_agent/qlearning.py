@@ -254,6 +254,44 @@ def update(q: np.ndarray, layout: TableLayout, s: np.ndarray, a: np.ndarray, tar
             compiled=compiled_for(s.shape[0], compiled))
 
 
+# ---- one run and one node in plain Python (a node process): the same bits as the kernels ----------------------
+
+
+def act_one(table: memoryview, lo: int, n_a: int, explores: bool, u_action: float, u_tie: float) -> tuple[int, float]:
+    """_act of one dense row table[lo : lo + n_a] (float32 memoryview): (action, V) as Python int and float.
+
+    max(), count() and index() find what _act's scan does: the best value, how many entries tie at it
+    and the first of them, at C speed instead of a loop per entry.
+    """
+    row = table[lo : lo + n_a].tolist()
+    best = max(row)
+    if explores:
+        return min(int(u_action * n_a), n_a - 1), best
+    n_tied = row.count(best)
+    if n_tied == 1:
+        return row.index(best), best
+    pick = min(int(u_tie * n_tied), n_tied - 1)
+    return [k for k, x in enumerate(row) if x == best][pick], best
+
+
+def update_one(table: memoryview, k: int, target: float, alpha: float, updated: memoryview | None = None) -> None:
+    """_update of entry k of a flat float32 memoryview (and its bool `updated` marks, for "replace")."""
+    q_new = (1.0 - alpha) * table[k] + alpha * target
+    if updated is not None:
+        if not updated[k]:
+            q_new = target
+        updated[k] = True
+    table[k] = q_new  # rounds to float32 as np.float32() does
+
+
+def weighted_sum_one(w: tuple[float, ...], x: list[float]) -> float:
+    """_weighted of one row: sum_k w[k] * x[k] in float64, strictly in ascending k."""
+    acc = w[0] * x[0]
+    for k in range(1, len(w)):
+        acc += w[k] * x[k]
+    return acc
+
+
 # ---- sparse tables: a row per (run, node, state) written so far ------------------------------------------------
 
 

@@ -123,6 +123,46 @@ def test_learning_kernels_compiled_equal_interpreted():
                 assert same(c_py[0], c_jit[0]) and same(c_py[-1], c_jit[-1])  # the tables and the `updated` masks
 
 
+@pytest.mark.parametrize("learning", [{}, {"q_first_update": "replace", "tie_break": "first"},
+                                      {"episode_end": "terminal", "q_init": -0.5}])
+def test_one_table_equals_the_kernels(learning):
+    # A node's scalar path (plain Python floats on a memoryview) against the kernels on (1, 1) arrays: the
+    # same actions, values and table bytes, through exploration, greedy ties, decay and evaluation.
+    from dvf.config import LearningConfig, ProtocolConfig
+    from dvf.ticks import Timeline
+    from node_agent.agent import OneTable, TabularAgents
+
+    tl = Timeline(ProtocolConfig(episode_steps=7, learn_steps=400, eval_steps=100), LearningConfig(**learning))
+    kernels = TabularAgents(np.array([6]), np.array([27]), [2], [3], tl)
+    plain = TabularAgents(np.array([6]), np.array([27]), [2], [3], tl)
+    one = OneTable(plain)
+    rnd = np.random.default_rng(11)
+    s = 0
+    for t in range(500):
+        a_k, v_k = kernels.act(t, np.array([[s]]))
+        a_p, v_p = one.act(t, s)
+        assert (int(a_k[0, 0]), float(v_k[0, 0])) == (a_p, v_p)
+        s_next = int(rnd.integers(6))
+        assert float(kernels.values(np.array([[s_next]]))[0, 0]) == one.values(s_next)
+        # Few distinct rewards and values: many entries tie.
+        r, v = -0.25 * int(rnd.integers(3)), float(np.float32(v_p))
+        kernels.learn(t, np.array([[s]]), a_k, np.array([[r]]), np.array([[v]]))
+        one.learn(t, s, a_p, r, v)
+        s = s_next
+    assert kernels.q.tobytes() == plain.q.tobytes()
+    assert np.count_nonzero(plain.q != np.float32(tl.learning.q_init)) > 20  # the run did learn
+    plain.reset_tables()  # a new table (a rollback to tick 0): the scalar face follows it
+    assert one.values(0) == tl.learning.q_init
+
+
+def test_weighted_sum_one_equals_the_kernel():
+    rnd = np.random.default_rng(3)
+    for k in (1, 2, 5):
+        w, x = rnd.random(k) * (rnd.random(k) < 0.7), -rnd.random(k) * 10
+        want = ql.weighted_sum(w[None, None, :], x[None, :], compiled=False)[0, 0]
+        assert ql.weighted_sum_one(tuple(w.tolist()), x.tolist()) == want
+
+
 def test_a_node_process_never_loads_numba():
     # What a node does each tick, alone or in a group (and a plant of one run by default): interpreted
     # kernels, so no LLVM.
