@@ -268,7 +268,7 @@ class RunConfig:
         if self.recovery not in ("continue", "exact"):
             raise ConfigError(f"recovery is {self.recovery!r}; use continue or exact")
 
-    @property
+    @cached_property  # asked on every wait of a tick
     def stall_s(self) -> float:
         """S without a completed tick after which the orchestrator stops waiting for the plant to go on.
 
@@ -276,7 +276,7 @@ class RunConfig:
         """
         return max(30.0, 3 * self.tick_timeout_s)
 
-    @property
+    @cached_property
     def give_up_s(self) -> float:
         """S any process waits for a peer with no progress before it gives the run up (stall plus start timeout)."""
         return self.stall_s + self.start_timeout_s

@@ -9,6 +9,7 @@ Every process imports this module and nothing else to speak to the others. Keys 
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
@@ -406,12 +407,25 @@ def _check_body(cls: type[Msg], kw: dict[str, Any]) -> None:
                                     f"{MAX_LOG_DEPTH} deep and {MAX_LOG_ITEMS} items")
 
 
+_NAMES: dict[type[Msg], tuple[str, ...]] = {cls: tuple(name for name, _, _ in spec) for cls, spec in _SPECS.items()}
+# The kinds with rules beyond field types (_check_body); the others skip the call.
+_CHECKED = frozenset((Control, Request, Requests, Observations, Cost, Log))
+
+
+_PACKERS = threading.local()  # a Packer per thread, made once: packb makes one a call (twice the cost)
+
+
 def encode(msg: Msg) -> bytes:
     """Msgpack bytes of a message (plain Python types only: convert numpy values before)."""
-    doc: dict[str, Any] = {"v": SCHEMA, "k": msg.KIND, "run": msg.run, "tick": msg.tick, "from": msg.sender}
-    for name, _base, _opt in _SPECS[type(msg)]:
-        doc[name] = getattr(msg, name)
-    return msgpack.packb(doc, use_bin_type=True)
+    d = msg.__dict__
+    doc: dict[str, Any] = {"v": SCHEMA, "k": msg.KIND, "run": d["run"], "tick": d["tick"], "from": d["sender"]}
+    for name in _NAMES[type(msg)]:
+        doc[name] = d[name]
+    try:
+        pack = _PACKERS.pack
+    except AttributeError:
+        pack = _PACKERS.pack = msgpack.Packer(use_bin_type=True).pack
+    return pack(doc)
 
 
 def decode(data: bytes, run: str | None = None, kind: type[Msg] | None = None) -> Msg:
@@ -422,11 +436,42 @@ def decode(data: bytes, run: str | None = None, kind: type[Msg] | None = None) -
     if len(data) > MAX_PAYLOAD_BYTES:
         raise WireError("too-big", f"{len(data)} bytes, more than {MAX_PAYLOAD_BYTES}")
     try:
-        doc = msgpack.unpackb(data, raw=False, strict_map_key=True)
+        doc = msgpack.unpackb(data)  # str as str, and only str or bytes map keys: msgpack 1's defaults
     except Exception as e:  # noqa: BLE001 - msgpack raises many types on garbage (Stop is no Exception)
         raise WireError("garbage", f"not msgpack ({type(e).__name__})") from None
-    if not isinstance(doc, dict):
+    # A header that follows the contract, tested at once (on every message's path); anything else goes
+    # through _header, which names the rule broken. Exact types: msgpack gives plain ones, and a bool is no int.
+    g = doc.get if type(doc) is dict else None
+    if g is None:
         raise WireError("not-a-map", "not a msgpack map")
+    v, k, hdr_run, tick, sender = g("v"), g("k"), g("run"), g("tick"), g("from")
+    cls = KINDS.get(k) if type(k) is str else None
+    if not (type(v) is int and v == SCHEMA and cls is not None and (kind is None or cls is kind)
+            and type(hdr_run) is str and type(sender) is str and type(tick) is int and tick >= 0
+            and (run is None or hdr_run == run)):
+        _header(doc, run, kind)
+    kw: dict[str, Any] = {"run": hdr_run, "tick": tick, "sender": sender}
+    for name, optional, dec, what in _FIELDS[cls]:
+        value = g(name, _MISSING)
+        if value is _MISSING:
+            raise WireError("missing-field", f"{cls.KIND}: missing field '{name}'")
+        if value is None:
+            if not optional:
+                raise WireError("field-type", f"{cls.KIND}: field '{name}' is null")
+        elif (value := dec(value)) is _BAD:
+            raise WireError("field-type", f"{cls.KIND}: field '{name}' must be {what}")
+        kw[name] = value
+    if cls in _CHECKED:
+        _check_body(cls, kw)
+    # Every field is checked and converted above: fill the frozen dataclass without its __init__ (which
+    # sets each field through object.__setattr__, twice the cost of the checks).
+    msg = object.__new__(cls)
+    msg.__dict__.update(kw)
+    return msg
+
+
+def _header(doc: dict, run: str | None, kind: type[Msg] | None) -> None:
+    """WireError naming the first rule a message's header breaks (decode's check found one)."""
     v = doc.get("v")
     if not _is_int(v) or v != SCHEMA:  # 1.0 and True equal 1 in Python, but are no schema version
         raise WireError("schema", f"schema {v!r}, expected {SCHEMA}")
@@ -442,20 +487,4 @@ def decode(data: bytes, run: str | None = None, kind: type[Msg] | None = None) -
         raise WireError("header", f"{cls.KIND}: header 'tick' must be an int >= 0")
     if run is not None and hdr_run != run:
         raise WireError("other-run", f"{cls.KIND}: for run {hdr_run!r}, not {run!r}")
-    kw: dict[str, Any] = {"run": hdr_run, "tick": tick, "sender": sender}
-    for name, optional, dec, what in _FIELDS[cls]:
-        value = doc.get(name, _MISSING)
-        if value is _MISSING:
-            raise WireError("missing-field", f"{cls.KIND}: missing field '{name}'")
-        if value is None:
-            if not optional:
-                raise WireError("field-type", f"{cls.KIND}: field '{name}' is null")
-        elif (value := dec(value)) is _BAD:
-            raise WireError("field-type", f"{cls.KIND}: field '{name}' must be {what}")
-        kw[name] = value
-    _check_body(cls, kw)
-    # Every field is checked and converted above: fill the frozen dataclass without its __init__ (which
-    # sets each field through object.__setattr__, twice the cost of the checks).
-    msg = object.__new__(cls)
-    msg.__dict__.update(kw)
-    return msg
+    raise AssertionError("decode found a header fault that _header does not name")  # unreachable

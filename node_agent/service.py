@@ -67,6 +67,8 @@ class Node(Role):
         self._linked_at: tuple[int | None, set[str]] = (None, set())
         self._rows: dict[tuple[int, ...], tuple[tuple[tuple[int, ...], Any], tuple[tuple[int, ...], Any]]] = {}
         self.member_from: dict[str, int] = {}  # neighbour -> first tick it takes part in
+        self._members_changed = 0  # counts changes of member_from (for _expected's kept answer)
+        self._expected_at: tuple[tuple[int, int, int] | None, list[str]] = (None, [])
         self.obs: dict[int, wire.Obs] = {}
         self.nb: dict[int, dict[str, wire.Neighbour]] = {}
         self.grw: dict[int, float] = {}
@@ -167,6 +169,7 @@ class Node(Role):
             self.plant_instance = next(iter(plants))
         if c.role == "node" and c.gone and c.ident in self.member_from:
             del self.member_from[c.ident]
+            self._members_changed += 1
             self.svc.log(self.t or 0, "neighbour-left", neighbour=c.ident)
 
     def _on_ctl(self, m: wire.Control, key: str) -> None:
@@ -213,6 +216,7 @@ class Node(Role):
         # a forged far-future tick must not change whom this node waits for.
         if self.t is not None and m.sender not in self.member_from and self.svc.members.alive(f"node/{m.sender}"):
             self.member_from[m.sender] = m.tick
+            self._members_changed += 1
             if m.tick > 0:
                 self.svc.log(self.t, "neighbour-joined", neighbour=m.sender, first_tick=m.tick)
         self.nb.setdefault(m.tick, {})[m.sender] = m
@@ -235,9 +239,15 @@ class Node(Role):
         return all(j in got for j in self._expected(t))
 
     def _expected(self, t: int) -> list[str]:
-        """Neighbours whose terms for the update at tick t are awaited: linked, live, joined by then."""
-        linked = self._linked(t - 1)
-        return [j for j in self.neighbours if j in linked and j in self.member_from and self.member_from[j] <= t]
+        """Neighbours whose terms for the update at tick t are awaited: linked, live, joined by then.
+
+        Asked on each inbox item while waiting: the answer is kept until the tick or the membership changes.
+        """
+        key = (t, id(self.member_from), self._members_changed)
+        if self._expected_at[0] != key:
+            linked, joined = self._linked(t - 1), self.member_from
+            self._expected_at = (key, [j for j in self.neighbours if j in linked and j in joined and joined[j] <= t])
+        return self._expected_at[1]
 
     # ---- the run -------------------------------------------------------------------------------
     def start(self) -> Steps:
@@ -267,6 +277,7 @@ class Node(Role):
         for j in self.neighbours:
             if svc.members.alive(f"node/{j}"):
                 self.member_from[j] = 0
+                self._members_changed += 1
         if not (yield from self._wait_or_give_up(lambda: bool(self.obs), "the first observation from the plant")):
             return False
         self.t = max(self.obs)  # a late joiner starts at the plant's newest tick
@@ -330,7 +341,8 @@ class Node(Role):
                                                               f"global reward of tick {self.t}")):
                 return None
             return self.obs.pop(self.t)
-        if not (yield from self._wait_or_give_up(lambda t=self.t: any(k >= t or self.replay for k in self.obs),
+        if not (yield from self._wait_or_give_up(lambda t=self.t: bool(self.obs) and (self.replay
+                                                                                      or max(self.obs) >= t),
                                                  f"observation of tick {self.t} or later")):
             return None
         t = max(self.obs)

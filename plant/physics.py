@@ -9,6 +9,11 @@ import numpy as np
 from dvf.kernel import compiled_for, kernel
 from plant.grid import Grid
 
+try:  # the LAPACK gufunc behind numpy.linalg.solve (numpy 1.x and 2.x); linalg.solve itself if it moves
+    from numpy.linalg import _umath_linalg
+except ImportError:  # pragma: no cover
+    _umath_linalg = None
+
 
 @dataclass(frozen=True, eq=False)
 class Circuit:
@@ -243,6 +248,19 @@ def _parts(c: Circuit, level: np.ndarray, in_service: np.ndarray | None, dense: 
     return level, mask, out
 
 
+def _solve_dense(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.linalg.solve(a, b) of a stack of float64 systems (B, n, n) and (B, n, 1): the very gufunc it calls.
+
+    Without linalg.solve's per-call checks and error-state switch, which cost 6x the LAPACK call on a
+    system of 4 unknowns (the plant solves one every tick). A singular system (a grid file that
+    passed validation cannot make one) goes to linalg.solve, which raises LinAlgError for it.
+    """
+    if _umath_linalg is None:
+        return np.linalg.solve(a, b)
+    x = _umath_linalg.solve(a, b, signature="dd->d")
+    return x if np.isfinite(x).all() else np.linalg.solve(a, b)
+
+
 def solve(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None,
           compiled: bool | None = None) -> np.ndarray:
     """Bus voltages (B, n_bus) in volts for resistor levels (B, L): distributors, cities, providers.
@@ -258,7 +276,7 @@ def solve(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None,
         t = c.tree
         v_dist = _solve_tree(diag, rhs, g, t.roots, t.node, t.parent, t.line, t.wave_start, compiled=compiled)
     else:
-        v_dist = np.linalg.solve(gm, rhs[..., None])[..., 0]
+        v_dist = _solve_dense(gm, rhs[..., None])[..., 0]
     return _bus_voltages(v_dist, level, mask, c.city_line, c.city_owner, c.city_ratio, c.provider_volt,
                          c.n_unknown, compiled=compiled)
 

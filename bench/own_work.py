@@ -1,0 +1,152 @@
+"""A node's and the plant's own work per tick: the real roles, each alone in a process, fed from their inbox.
+
+Usage: python bench/own_work.py [--grid B] [--node D1] [--ticks 4000] [--repeat 5] [--against DIR]
+
+Each role runs its whole tick loop (inbox, decoding, checks, its work, puts) as in `dvf up`, with
+its checkpoints as there, on a Zenoh session of its own with nobody listening: what it would
+receive is put in its inbox beforehand, encoded as on the wire and in the order a run brings it
+(a node: the plant's observations and its neighbours' values; the plant: every node's requests),
+so nothing but the role's own thread is timed. The figure is main-thread CPU per tick, start-up
+taken off (from the first tick on, and two lengths of run: their difference). What the Zenoh threads cost to bring the
+messages is the floor's (bench/floor.py), not counted here. --against DIR times the checkout at
+DIR (a git worktree of another commit, say) in the same way, alternating with this one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _feed(role: str, grid: str, name: str, ticks: int, ckpt_dir: str):
+    """The run config, and the inbox items of a whole run of `role` (name: the node's), in a run's order."""
+    from dvf import wire
+    from dvf.config import ExperimentConfig, ProtocolConfig, RunConfig
+    from dvf.service import Item
+    from plant import spaces
+    from plant.grid import load_grid
+
+    g = load_grid(grid)
+    learn = ticks * 3 // 4
+    protocol = ProtocolConfig(learn_steps=learn, eval_steps=ticks - learn)
+    rc = RunConfig.of(g, "dvf", 0, ExperimentConfig(protocol=protocol), "bench", checkpoint_dir=ckpt_dir,
+                      checkpoint_every=1000)  # as dvf up
+    keys = wire.Keys(rc.run_id)
+    rng = np.random.default_rng(0)
+    r_max = spaces.max_step_cost(g)
+    i = g.node_index(name)
+    nbrs = [g.distributors[j] for j in g.neighbours[i]]
+    peers = [("orchestrator", "orchestrator"), *(("plant", "plant") for _ in [0] if role == "node"),
+             *(("node", j) for j in (nbrs if role == "node" else g.distributors))]
+    items = [Item("alive", keys.alive(r, ident, "0"), b"", False) for r, ident in peers]
+    items.append(Item("ctl", keys.ctl, wire.encode(wire.Control(rc.run_id, 0, "orchestrator", cmd="start",
+                                                                until=ticks + 1, expected=g.distributors)), False))
+    views = spaces.view_index(g)
+    for t in range(ticks + 1):
+        if role == "node":
+            reward = None if t == 0 else -float(rng.uniform(0, r_max))
+            items.append(Item("obs", keys.obs(name), wire.encode(wire.Obs(
+                rc.run_id, t, "plant", state=int(rng.integers(g.n_states[i])), act_state=None, reward=reward,
+                final=t == ticks, v_own_volt=0.97, lines=tuple((int(li), 0.96, 2) for li in g.line_ids[:2]))), False))
+            items += [Item("nb", keys.nb(j), wire.encode(wire.Neighbour(
+                rc.run_id, t, j, value=-float(rng.uniform(0, 10 * r_max)), reward=reward)), False) for j in nbrs]
+        elif t < ticks:
+            for k, d in enumerate(g.distributors):
+                lines = tuple(int(g.line_ids[li]) for li in views.line[views.owner == k])
+                items.append(Item("req", keys.req(d), wire.encode(wire.Request(
+                    rc.run_id, t, d, lines=lines, requests=tuple(rng.integers(-1, 2, len(lines)).tolist()))), False))
+    items.append(Item("ctl", keys.ctl, wire.encode(wire.Control(rc.run_id, 1, "orchestrator", cmd="stop",
+                                                                until=0, expected=())), False))
+    return rc, items
+
+
+def role_cpu_s(role: str, grid: str, name: str, ticks: int) -> float:
+    """Main-thread CPU seconds of one role's whole run of `ticks` ticks, fed from its inbox."""
+    import tempfile
+
+    from dvf.service import Service, as_steps, drive
+    from dvf.transport import TransportConfig, free_tcp_endpoint
+
+    with tempfile.TemporaryDirectory() as d:
+        rc, items = _feed(role, grid, name, ticks, d)
+        with Service(TransportConfig(listen=(free_tcp_endpoint(),)), rc.run_id, role, name) as svc:
+            if role == "node":
+                from node_agent.service import Node
+                r = Node(svc, rc, name)
+            else:
+                from plant.service import Plant
+                r = Plant(svc, rc)
+            for it in items:
+                svc._q.put(it)
+            cpu0 = [0.0]
+            ticks_of = r.ticks
+
+            def timed_ticks():  # from the first tick on: start-up (and a first compile) left out
+                cpu0[0] = time.thread_time()
+                return (yield from as_steps(ticks_of()))
+
+            r.ticks = timed_ticks
+            drive(r.steps(), svc)
+            spent = time.thread_time() - cpu0[0]
+            done = r.updates if role == "node" else r.t
+            if done != (rc.experiment.protocol.learn_steps if role == "node" else ticks):
+                raise SystemExit(f"the {role} stopped at {done}: the feed is wrong")
+    return spent
+
+
+def per_tick_us(role: str, grid: str, name: str, ticks: int, checkout: Path) -> float:
+    """us of main-thread CPU per tick, start-up taken off: runs of ticks / 4 and of ticks, in fresh processes."""
+    out = []
+    for n in (ticks // 4, ticks):
+        p = subprocess.run([sys.executable, __file__, "--child", role, "--grid", grid, "--node", name,
+                            "--ticks", str(n)], env={**os.environ, "PYTHONPATH": str(checkout)}, cwd=checkout,
+                           capture_output=True, text=True, check=False)
+        if p.returncode != 0:
+            raise SystemExit(f"the {role} run in {checkout} failed: {p.stderr.strip().splitlines()[-1:]}")
+        out.append(json.loads(p.stdout.strip().splitlines()[-1])["cpu_s"])
+    return (out[1] - out[0]) / (ticks - ticks // 4) * 1e6
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--grid", default="B")
+    ap.add_argument("--node", default="D1", help="the node timed")
+    ap.add_argument("--ticks", type=int, default=4000)
+    ap.add_argument("--repeat", type=int, default=5, help="measurements of each checkout (alternating)")
+    ap.add_argument("--against", help="another checkout to time the same way, alternating with this one")
+    ap.add_argument("--roles", default="node,plant", help="node, plant or both")
+    ap.add_argument("--child", choices=("node", "plant"), help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.child:
+        print(json.dumps({"cpu_s": role_cpu_s(a.child, a.grid, a.node, a.ticks)}))
+        return
+    checkouts = [ROOT] + ([Path(a.against).resolve()] if a.against else [])
+    for role in a.roles.split(","):
+        for c in checkouts:  # once untimed: numba's cache of each checkout is then written
+            per_tick_us(role, a.grid, a.node, 8, c)
+        got: dict[Path, list[float]] = {c: [] for c in checkouts}
+        for _ in range(a.repeat):
+            for c in checkouts:
+                got[c].append(per_tick_us(role, a.grid, a.node, a.ticks, c))
+        what = f"node {a.node}" if role == "node" else "the plant"
+        for c, v in got.items():
+            print(f"grid {a.grid}, {what}, {c}: main-thread CPU per tick median {np.median(v):.1f} us "
+                  f"(min {min(v):.1f}, max {max(v):.1f}, {len(v)} runs)")
+        if a.against:
+            ratio = np.median(got[checkouts[1]]) / np.median(got[ROOT])
+            print(f"grid {a.grid}, {what}: {checkouts[1].name} / this checkout {ratio:.2f}")
+
+
+if __name__ == "__main__":
+    if "--child" not in sys.argv:  # a child imports the checkout on its PYTHONPATH
+        sys.path.insert(0, str(ROOT))
+    main()
