@@ -1,8 +1,8 @@
 """Distributed tick rate: ticks/s and tick period p50/p99 of `dvf up` on grids B and D, beside a Zenoh
 ping-pong round trip between two Python processes measured in the same run; with each process's CPU
 per tick (all threads, and the main thread; start-up left out), its start-up and its peak memory.
-First, a node's own work per tick in a warm loop with no messaging at all (what its CPU in a run is
-compared with).
+First, a node's and the plant's own work per tick fed from their inbox with no messaging at all
+(bench/own_work.py: what their CPU in a run is compared with).
 
 Usage: python bench/ticks.py [--ticks 4000] [--grids B,D] [--algorithm dvf]
 """
@@ -14,63 +14,10 @@ import json
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-
-
-def own_work(grid: str = "B", node: int = 1, ticks: int = 5000) -> dict[str, float]:
-    """Microseconds per tick of what a node does with its messages, in one warm loop: the same calls."""
-    import numpy as np
-
-    from dvf import wire
-    from dvf.config import load_experiment
-    from dvf.ticks import Timeline, act_and_value
-    from node_agent.agent import TabularAgents
-    from node_agent.qlearning import weighted_sum
-    from node_agent.weights import weight_rows
-    from plant import spaces
-    from plant.grid import load_grid
-
-    cfg, g = load_experiment(), load_grid(grid)
-    tl = Timeline(cfg.protocol, cfg.learning)
-    agents = TabularAgents(g.n_states[[node]], g.n_actions[[node]], [node], [0], tl)
-    views = spaces.view_index(g).select(np.array([node]))
-    lines = tuple(int(g.line_ids[li]) for li in views.line)
-    nbrs = list(g.neighbours[node])
-    obs = wire.encode(wire.Obs("r", 1, "plant", state=5, act_state=None, reward=-0.5, final=False, v_own_volt=0.98,
-                               lines=tuple((li, 0.97, 2) for li in lines)))
-    nb = wire.encode(wire.Neighbour("r", 1, g.distributors[nbrs[0]], value=-3.2, reward=-0.1))
-    spent = dict.fromkeys(("decode", "act", "requests", "encode", "learn"), 0.0)
-    s_prev = a_prev = None
-    for t in range(ticks):
-        t0 = time.perf_counter()
-        o = wire.decode(obs, "r", wire.Obs)
-        got = [wire.decode(nb, "r", wire.Neighbour) for _ in nbrs]
-        t1 = time.perf_counter()
-        s_next = np.array([[o.state]])
-        a, v = act_and_value(agents, t, s_next, None, False)
-        t2 = time.perf_counter()
-        req = spaces.requests(views, a)[0]
-        t3 = time.perf_counter()
-        wire.encode(wire.Request("r", t, "D", lines=lines, requests=tuple(int(x) for x in req)))
-        wire.encode(wire.Neighbour("r", t, "D", value=float(v[0, 0]), reward=o.reward))
-        t4 = time.perf_counter()
-        if s_prev is not None:
-            wr, wv = weight_rows("dvf", node, nbrs, g.n_dist)
-            r_vec, v_vec = np.zeros((1, g.n_dist)), np.zeros((1, g.n_dist))
-            r_vec[0, node], v_vec[0, node] = o.reward, float(v[0, 0])
-            for j, m in zip(nbrs, got, strict=True):
-                r_vec[0, j], v_vec[0, j] = m.reward, m.value
-            terms = weighted_sum(wr[None, None], r_vec), weighted_sum(wv[None, None], v_vec)
-            agents.learn(t - 1, s_prev, a_prev, *terms)
-        t5 = time.perf_counter()
-        s_prev, a_prev = s_next, a
-        for k, dt in zip(spent, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True):
-            spent[k] += dt
-    return {k: v / ticks * 1e6 for k, v in spent.items()}
 
 
 def main() -> None:
@@ -79,11 +26,12 @@ def main() -> None:
     ap.add_argument("--grids", default="B,D")
     ap.add_argument("--algorithm", default="dvf")
     a = ap.parse_args()
+    from bench.own_work import per_tick_us
     from bench.pingpong import run as pingpong
 
-    own = own_work()
-    print(f"a node's own work per tick in a warm loop (grid B, node D1, no messaging): {sum(own.values()):.0f} us ("
-          + ", ".join(f"{k} {v:.1f}" for k, v in own.items()) + ")")
+    own = {role: per_tick_us(role, "B", "D1", 4000, ROOT) for role in ("node", "plant")}
+    print(f"own work per tick, fed from the inbox with no messaging (bench/own_work.py, grid B): node D1 "
+          f"{own['node']:.0f} us, the plant {own['plant']:.0f} us of main-thread CPU")
     rtt = pingpong(3000, 100)
     print(f"zenoh ping-pong round trip (2 Python processes, loopback): median {rtt['median_us']:.0f} us, "
           f"p99 {rtt['p99_us']:.0f} us")

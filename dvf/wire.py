@@ -377,13 +377,16 @@ def _plain_data(value: Any, depth: int, budget: list[int]) -> bool:
     return False  # bytes, msgpack extension types
 
 
+_REQUEST_VALUES = frozenset((-1, 0, 1))
+
+
 def _check_body(cls: type[Msg], kw: dict[str, Any]) -> None:
     """The rules of a kind beyond field types."""
     if cls is Control and kw["cmd"] not in CONTROL_COMMANDS:
         raise WireError("bad-value", f"ctl: unknown cmd {kw['cmd']!r}")
     if cls is Request and len(kw["lines"]) != len(kw["requests"]):
         raise WireError("bad-value", "req: 'lines' and 'requests' differ in length")
-    if cls is Request and any(r not in (-1, 0, 1) for r in kw["requests"]):
+    if cls is Request and not _REQUEST_VALUES.issuperset(kw["requests"]):  # ints already (no bools)
         raise WireError("bad-value", "req: requests must be -1, 0 or +1")
     if cls is Requests:
         if not len(kw["nodes"]) == len(kw["lines"]) == len(kw["requests"]):

@@ -258,7 +258,7 @@ def _solve_dense(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     if _umath_linalg is None:
         return np.linalg.solve(a, b)
     x = _umath_linalg.solve(a, b, signature="dd->d")
-    return x if np.isfinite(x).all() else np.linalg.solve(a, b)
+    return x if np.add.reduce(x, axis=None) * 0.0 == 0.0 else np.linalg.solve(a, b)  # NaN if any entry is NaN or inf
 
 
 def solve(c: Circuit, level: np.ndarray, in_service: np.ndarray | None = None,

@@ -82,6 +82,7 @@ class Plant(Role):
         self.names = self.grid.distributors
         self.index = self.grid.distributor_index
         self.node_views = [np.flatnonzero(lv.owner == i) for i in range(self.grid.n_dist)]
+        self.view_lists = [v.tolist() for v in self.node_views]  # each node's views, as _step fills them
         self.node_lines = [tuple(self.grid.line_ids[li] for li in lv.line[v]) for v in self.node_views]
         self.view_line_ids = [int(self.grid.line_ids[li]) for li in lv.line]
         self.view_bounds = [*lv.starts.tolist(), int(lv.owner.size)]
@@ -305,13 +306,14 @@ class Plant(Role):
 
     def _step(self, t: int) -> None:
         """Apply tick t's requests, solve, log its cost, reset the episode if it ends, publish tick t + 1."""
-        req = np.zeros((1, self.sim.views.owner.size), dtype=np.int64)
+        req = [0] * self.sim.views.owner.size  # a missing node's lines hold
         for name, m in self.reqs.items():
-            req[0, self.node_views[self.index[name]]] = m.requests
+            for v, r in zip(self.view_lists[self.index[name]], m.requests, strict=True):
+                req[v] = r
         if t in self.topology_ticks:
             mask = topology.in_service(self.grid, self.sim.outages, t)
             self.svc.log(t, "topology", open_lines=[self.grid.line_ids[k] for k in np.flatnonzero(mask == 0)])
-        self.sim.apply(req, t)
+        self.sim.apply(np.array([req], dtype=np.int64), t)
         r = self.sim.rewards
         self.costs.add(t, float(self.sim.cost[0]), tuple(sorted(set(self.names) - set(self.reqs))))
         s_next, v_bus, level = self.sim.node_states[0], self.sim.v_bus[0], self.sim.level[0]

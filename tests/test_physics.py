@@ -169,3 +169,14 @@ def test_grids_with_a_cycle_or_below_the_crossover_keep_the_dense_solve():
     assert physics.circuit(_generated("tree", physics.TREE_SOLVE_MIN_DIST - 1)).tree is None
     assert physics.circuit(load_grid("B")).tree is None  # the paper's grids: unchanged
     assert physics.tree_plan(load_grid("B")) is not None  # (a chain is a tree all the same)
+
+
+def test_the_dense_solve_is_numpys_bit_for_bit_and_refuses_a_singular_system():
+    rnd = np.random.default_rng(7)
+    for n in (1, 4, 8):
+        a = rnd.random((5, n, n)) + n * np.eye(n)  # diagonally dominant, as a nodal matrix is
+        b = rnd.random((5, n, 1))
+        assert physics._solve_dense(a, b).tobytes() == np.linalg.solve(a, b).tobytes()
+    singular = np.ones((1, 2, 2))
+    with pytest.raises(np.linalg.LinAlgError), np.errstate(invalid="ignore"):
+        physics._solve_dense(singular, np.ones((1, 2, 1)))
