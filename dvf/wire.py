@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass, fields
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import msgpack
 
@@ -257,6 +257,7 @@ class Log(Msg):
     data: dict
 
 
+M = TypeVar("M", bound=Msg)
 KINDS: dict[str, type[Msg]] = {c.KIND: c for c in (Obs, Observations, Neighbour, Request, Requests, GlobalReward,
                                                     Cost, Control, Log)}
 CONTROL_COMMANDS = ("start", "grant", "stop", "resend", "hold", "rollback", "go")
@@ -408,6 +409,16 @@ def _check_body(cls: type[Msg], kw: dict[str, Any]) -> None:
     if cls is Log and not _plain_data(kw["data"], 0, [MAX_LOG_ITEMS]):
         raise WireError("log-data", f"log: data must be plain (str keys, numbers, str, lists, maps), at most "
                                     f"{MAX_LOG_DEPTH} deep and {MAX_LOG_ITEMS} items")
+
+
+def make(cls: type[M], run: str, tick: int, sender: str, **body: Any) -> M:
+    """cls(run, tick, sender, **body) without the frozen dataclass's __init__, at half its cost (a tick's messages).
+
+    Every body field must be named (encode reads each); nothing is checked, as __init__ checks nothing either.
+    """
+    msg = object.__new__(cls)
+    msg.__dict__.update(run=run, tick=tick, sender=sender, **body)
+    return msg
 
 
 _NAMES: dict[type[Msg], tuple[str, ...]] = {cls: tuple(name for name, _, _ in spec) for cls, spec in _SPECS.items()}

@@ -373,7 +373,7 @@ class Node(Role):
             requests = None if a is None else tuple(spaces.requests(self.views, a, self.compiled)[0].tolist())
             v_next = float(v[0, 0])
         if requests is not None:
-            req = wire.Request(keys.run, t, self.name, lines=self.lines, requests=requests)
+            req = wire.make(wire.Request, keys.run, t, self.name, lines=self.lines, requests=requests)
             if self.batch is None:
                 self.svc.put(self.req_key, req)
             else:
@@ -381,7 +381,7 @@ class Node(Role):
         if not math.isfinite(v_next):  # cannot happen with range-checked inputs; never let one spread
             raise RunError(f"node {self.name}: its table holds a non-finite value at tick {t}; "
                            f"delete its checkpoint and start it again")
-        self.svc.put(self.nb_key, wire.Neighbour(keys.run, t, self.name, value=v_next, reward=o.reward))
+        self.svc.put(self.nb_key, wire.make(wire.Neighbour, keys.run, t, self.name, value=v_next, reward=o.reward))
         return (s_next if s_reset is None else s_reset), a, v_next
 
     def ticks(self) -> Steps:

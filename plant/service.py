@@ -83,6 +83,8 @@ class Plant(Role):
         self.index = self.grid.distributor_index
         self.node_views = [np.flatnonzero(lv.owner == i) for i in range(self.grid.n_dist)]
         self.view_lists = [v.tolist() for v in self.node_views]  # each node's views, as _step fills them
+        self.obs_keys = [svc.keys.obs(n) for n in self.names]
+        self.member_ids = {n: f"node/{n}" for n in self.names}  # as the membership names them
         self.node_lines = [tuple(self.grid.line_ids[li] for li in lv.line[v]) for v in self.node_views]
         self.view_line_ids = [int(self.grid.line_ids[li]) for li in lv.line]
         self.view_bounds = [*lv.starts.tolist(), int(lv.owner.size)]
@@ -152,7 +154,8 @@ class Plant(Role):
         if self.ckpt.enabled:  # only a checkpointing plant needs the snapshot
             self._snapshot(tick, s_next, s_act, r, v_bus, level)
         lv, run, final = self.sim.views, self.keys.run, self.timeline.is_final(tick)
-        self.tick_expected = {n for n in self.expected if self.svc.members.alive(f"node/{n}")}
+        live, who = self.svc.members.live, self.member_ids
+        self.tick_expected = {n for n in self.expected if live.get(who[n])}
         if r is not None and self.rc.algorithm == "global":
             g = float(spaces.global_reward(r)[0])
             self.svc.put(self.keys.reward, wire.GlobalReward(run, tick, "plant", reward=g))
@@ -171,8 +174,8 @@ class Plant(Role):
             if (group := self.via.get(name)) is not None:
                 groups.setdefault(group, []).append(i)
                 continue
-            self.svc.put(self.keys.obs(name), wire.Obs(
-                run, tick, "plant", state=states[i], act_state=None if acts is None else acts[i],
+            self.svc.put(self.obs_keys[i], wire.make(
+                wire.Obs, run, tick, "plant", state=states[i], act_state=None if acts is None else acts[i],
                 reward=None if rs is None else rs[i], final=final, v_own_volt=own_v[i], lines=lines(i)))
         for group, idx in groups.items():
             self.svc.put(self.keys.obss(group), wire.Observations(

@@ -3,6 +3,7 @@ reliability review, each failing on the code before the fix (the finding's numbe
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -139,6 +140,21 @@ def test_values_beyond_what_the_model_allows_are_refused(tmp_path):
     node._on_neighbour(wire.Neighbour(RUN, 3, j, value=-bound, reward=-spaces.max_step_cost(node.grid)),
                        node.keys.nb(j))
     assert list(node.nb[3]) == [j], "the model's extreme values are fine"
+
+
+def test_a_message_made_without_init_is_the_same_message():
+    """wire.make (the tick's messages) gives what the dataclass gives: equal, the same bytes, decoded back."""
+    samples = [
+        wire.Obs(RUN, 4, "plant", state=3, act_state=None, reward=-0.5, final=False, v_own_volt=0.97,
+                 lines=((1, 0.96, 2),)),
+        wire.Request(RUN, 4, "D1", lines=(1, 2), requests=(-1, 1)),
+        wire.Neighbour(RUN, 4, "D1", value=-3.25, reward=None),
+    ]
+    for m in samples:
+        made = wire.make(type(m), m.run, m.tick, m.sender, **{f: getattr(m, f) for f in wire._NAMES[type(m)]})
+        assert made == m and wire.encode(made) == wire.encode(m) and wire.decode(wire.encode(made), RUN) == m
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            made.tick = 5
 
 
 def test_the_decoder_refuses_non_finite_numbers():
