@@ -10,21 +10,23 @@ The engine, the plant and node processes, the PettingZoo env's tests and the ben
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
-
-import numpy as np
+from typing import Any, Protocol
 
 from dvf.config import LearningConfig, ProtocolConfig
 
 
 class Actor(Protocol):
-    """Tables that act and value states (node_agent.agent.TabularAgents): batch (B, N) in, (B, N) out."""
+    """Tables that act and value states: (B, N) arrays, or one state's ints and floats.
 
-    def act(self, tick: int, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    node_agent.agent.TabularAgents takes and gives batches; its scalar face, node_agent.agent.OneTable,
+    an int state, an int action and a float value.
+    """
+
+    def act(self, tick: int, s: Any) -> tuple[Any, Any]:
         """Actions chosen at `tick` in states s, and V(s) from the same rows."""
         ...
 
-    def values(self, s: np.ndarray) -> np.ndarray:
+    def values(self, s: Any) -> Any:
         """V(s) = max_a Q[s, a]."""
         ...
 
@@ -83,8 +85,7 @@ class Timeline:
         return lr.eps_final ** ((t - hold) / max(1, n - hold))
 
 
-def act_and_value(actor: Actor, tick: int, s_next: np.ndarray, s_reset: np.ndarray | None,
-                  final: bool) -> tuple[np.ndarray | None, np.ndarray]:
+def act_and_value(actor: Actor, tick: int, s_next: Any, s_reset: Any | None, final: bool) -> tuple[Any | None, Any]:
     """A node's step at the observation of `tick`: its next action (None when final) and V(x') to publish.
 
     ``s_next`` is x', the state the transition ended in; ``s_reset`` the state of a new episode

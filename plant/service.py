@@ -85,7 +85,7 @@ class Plant(Role):
         self.view_lists = [v.tolist() for v in self.node_views]  # each node's views, as _step fills them
         self.obs_keys = [svc.keys.obs(n) for n in self.names]
         self.member_ids = {n: f"node/{n}" for n in self.names}  # as the membership names them
-        self.node_lines = [tuple(self.grid.line_ids[li] for li in lv.line[v]) for v in self.node_views]
+        self.node_lines = [tuple(int(self.grid.line_ids[li]) for li in lv.line[v]) for v in self.node_views]
         self.view_line_ids = [int(self.grid.line_ids[li]) for li in lv.line]
         self.view_bounds = [*lv.starts.tolist(), int(lv.owner.size)]
         self.granted = 0
