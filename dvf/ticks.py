@@ -18,8 +18,8 @@ from dvf.config import LearningConfig, ProtocolConfig
 class Actor(Protocol):
     """Tables that act and value states: (B, N) arrays, or one state's ints and floats.
 
-    node_agent.agent.TabularAgents takes and gives batches; its scalar face, node_agent.agent.OneTable,
-    an int state, an int action and a float value.
+    node_agent.agent.TabularAgents takes and gives batches; its scalar faces (node_agent.agent.scalar_face)
+    take an int state and give an int action and a float value.
     """
 
     def act(self, tick: int, s: Any) -> tuple[Any, Any]:

@@ -270,3 +270,37 @@ class OneTable:
             value_term = 0.0
         q, updated = self._table()
         ql.update_one(q, s * self.n_a + a, reward_term + self.gamma * value_term, tl.alpha(tick), updated)
+
+
+class KernelTable:
+    """OneTable's face on a sparse 1 x 1 TabularAgents (a distributor with many lines): through its kernels.
+
+    The sparse update reuses the rows its act found when given the very state array acted on, so the
+    arrays of the last two acts are kept with their states.
+    """
+
+    def __init__(self, agents: TabularAgents) -> None:
+        self.agents = agents
+        self._acted: list[tuple[int, np.ndarray]] = []  # (state, the array acted on) of the last two acts
+
+    def act(self, tick: int, s: int) -> tuple[int, float]:
+        """TabularAgents.act for one state: (epsilon-greedy action, V(s))."""
+        s_arr = np.array([[s]])
+        self._acted = [*self._acted[-1:], (s, s_arr)]
+        a, v = self.agents.act(tick, s_arr)
+        return int(a[0, 0]), float(v[0, 0])
+
+    def values(self, s: int) -> float:
+        """V(s) = max_a Q[s, a]."""
+        return float(self.agents.values(np.array([[s]]))[0, 0])
+
+    def learn(self, tick: int, s: int, a: int, reward_term: float, value_term: float) -> None:
+        """TabularAgents.learn of one transition (a no-op in the evaluation phase)."""
+        s_arr = next((arr for st, arr in reversed(self._acted) if st == s), None)
+        self.agents.learn(tick, np.array([[s]]) if s_arr is None else s_arr, np.array([[a]]), np.array([[reward_term]]),
+                          np.array([[value_term]]))
+
+
+def scalar_face(agents: TabularAgents) -> OneTable | KernelTable:
+    """A 1 x 1 table's ints-and-floats face: OneTable for a dense one, KernelTable for a sparse one."""
+    return OneTable(agents) if agents.sparse is None else KernelTable(agents)

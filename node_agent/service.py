@@ -5,7 +5,6 @@ from __future__ import annotations
 import functools
 import math
 import time
-from typing import Any
 
 import numpy as np
 
@@ -17,7 +16,7 @@ from dvf.service import HELLO_EVERY_S, Role, RunError, Service, Steps, serve, se
 from dvf.ticks import Timeline, act_and_value
 from dvf.transport import TransportConfig
 from node_agent import qlearning as ql
-from node_agent.agent import OneTable, TabularAgents, tables_sha256
+from node_agent.agent import TabularAgents, scalar_face, tables_sha256
 from node_agent.weights import SPARSE_WEIGHTS_MIN_DIST, needs_neighbours, weight_rows
 from plant import spaces, topology
 from plant.grid import load_grid
@@ -53,9 +52,9 @@ class Node(Role):
         self.lines = tuple(int(g.line_ids[li]) for li in self.views.line)
         self.agents = TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], [rc.trial], self.timeline, self.compiled,
                                     budget_mib=rc.experiment.learning.node_table_budget_mib)
-        # A dense table goes through its scalar face (ints and floats, no numpy per tick); a sparse one,
-        # a distributor with many lines, through the kernels. Either way the same bits.
-        self.one = OneTable(self.agents) if self.agents.sparse is None else None
+        # The table's ints-and-floats face: a dense one with no numpy per tick, a sparse one (a distributor
+        # with many lines) through the kernels. Either way the same bits.
+        self.table = scalar_face(self.agents)
         self.action_mult = tuple(self.views.action_mult.tolist())  # a request is (a // mult) % 3 - 1
         self.need_r, self.need_v = needs_neighbours(rc.algorithm)
         self.n_states = int(g.n_states[i])
@@ -65,7 +64,7 @@ class Node(Role):
         self.max_reward = 1.01 * spaces.max_step_cost(g)
         self.max_value = self.max_reward / (1.0 - rc.experiment.learning.gamma)
         self._linked_at: tuple[int | None, set[str]] = (None, set())
-        self._rows: dict[tuple[int, ...], tuple[tuple[tuple[int, ...], Any], tuple[tuple[int, ...], Any]]] = {}
+        self._rows: dict[tuple[int, ...], tuple[tuple[tuple[int, ...], tuple[float, ...]], ...]] = {}
         self.member_from: dict[str, int] = {}  # neighbour -> first tick it takes part in
         self._members_changed = 0  # counts changes of member_from (for _expected's kept answer)
         self._expected_at: tuple[tuple[int, int, int] | None, list[str]] = (None, [])
@@ -78,9 +77,8 @@ class Node(Role):
         self.partial_ticks = 0
         self.replay = False  # set when a new plant instance appears mid-run
         self.plant_instance: str | None = None  # the live plant instance this node follows
-        # x_{t-1} and a_{t-1}: the transition the next update is of (ints, or (1, 1) arrays without self.one)
-        self.s_prev: int | np.ndarray | None = None
-        self.a_prev: int | np.ndarray | None = None
+        self.s_prev: int | None = None  # x_{t-1} and a_{t-1}: the transition the next update is of
+        self.a_prev: int | None = None
         self.restored_tick: int | None = None
         # Exact recovery restores at the orchestrator's rollback instead, from a snapshot every process holds.
         got = None if self.exact else self.ckpt.load(shapes=self.agents.table_shapes())
@@ -114,8 +112,8 @@ class Node(Role):
         """Snapshot of tick boundary self.t: the table and the transition the next update is of."""
         none = self.s_prev is None
         self.ckpt.save_snapshot(self.t, {**self.agents.table_arrays(),
-                                         "s_prev": np.asarray(0 if none else self.s_prev, np.int64).reshape(1, 1),
-                                         "a_prev": np.asarray(0 if none else self.a_prev, np.int64).reshape(1, 1)},
+                                         "s_prev": np.array([[0 if none else self.s_prev]], np.int64),
+                                         "a_prev": np.array([[0 if none else self.a_prev]], np.int64)},
                                 no_prev=none, updates=self.updates)
 
     def rollback_to(self, tick: int) -> None:
@@ -127,9 +125,8 @@ class Node(Role):
         else:
             a, meta = self.ckpt.load_snapshot(tick, shapes=self.agents.table_shapes())
             self.agents.load_tables(a)
-            self.s_prev, self.a_prev = (None, None) if meta["no_prev"] else (a["s_prev"], a["a_prev"])
-            if self.one is not None and self.s_prev is not None:
-                self.s_prev, self.a_prev = int(self.s_prev[0, 0]), int(self.a_prev[0, 0])
+            self.s_prev, self.a_prev = (None, None) if meta["no_prev"] else (int(a["s_prev"][0, 0]),
+                                                                              int(a["a_prev"][0, 0]))
             self.updates = int(meta["updates"])
         self.t = tick
         # Anything kept from tick `tick` on is what the replay sends again (every message is a pure function
@@ -359,20 +356,13 @@ class Node(Role):
             return None
         return self.obs.pop(t)
 
-    def _act(self, o: wire.Obs) -> tuple[int | np.ndarray, int | np.ndarray | None, float]:
+    def _act(self, o: wire.Obs) -> tuple[int, int | None, float]:
         """Act from the observation and publish the request and V(x'); returns (s_act, a, V(x'))."""
         keys, t = self.keys, o.tick
-        if self.one is not None:
-            s_next, s_reset = o.state, o.act_state
-            a, v_next = act_and_value(self.one, t, s_next, s_reset, o.final)
-            requests = None if a is None else tuple((a // m) % 3 - 1 for m in self.action_mult)
-        else:
-            s_next = np.array([[o.state]])
-            s_reset = None if o.act_state is None else np.array([[o.act_state]])
-            a, v = act_and_value(self.agents, t, s_next, s_reset, o.final)
-            requests = None if a is None else tuple(spaces.requests(self.views, a, self.compiled)[0].tolist())
-            v_next = float(v[0, 0])
-        if requests is not None:
+        s_next, s_reset = o.state, o.act_state
+        a, v_next = act_and_value(self.table, t, s_next, s_reset, o.final)
+        if a is not None:
+            requests = tuple((a // m) % 3 - 1 for m in self.action_mult)  # spaces.requests of one node
             req = wire.make(wire.Request, keys.run, t, self.name, lines=self.lines, requests=requests)
             if self.batch is None:
                 self.svc.put(self.req_key, req)
@@ -426,19 +416,12 @@ class Node(Role):
             rows = self._rows[reported] = tuple(self._columns(w) for w in pair)
         return rows
 
-    def _columns(self, w: np.ndarray) -> tuple[tuple[int, ...], np.ndarray | tuple[float, ...]]:
-        """The columns and their weights: (1, 1, K) for the kernels, or Python floats for self.one."""
+    def _columns(self, w: np.ndarray) -> tuple[tuple[int, ...], tuple[float, ...]]:
+        """The columns and their weights, as Python ints and floats."""
         cols = np.arange(self.n) if self.n < SPARSE_WEIGHTS_MIN_DIST else np.flatnonzero(w)
         if cols.size == 0:
             cols = np.array([self.i])
-        w_k = np.ascontiguousarray(w[cols], dtype=np.float64)
-        return tuple(cols.tolist()), (tuple(w_k.tolist()) if self.one is not None else w_k[None, None, :])
-
-    def _weighted(self, w: np.ndarray | tuple[float, ...], x: list[float]) -> float:
-        """sum_k w[k] x[k] in ascending k: the kernel's weighted sum, or its plain-Python form for self.one."""
-        if self.one is not None:
-            return ql.weighted_sum_one(w, x)
-        return float(ql.weighted_sum(w, np.array([x]), self.compiled)[0, 0])
+        return tuple(cols.tolist()), tuple(np.asarray(w[cols], dtype=np.float64).tolist())
 
     def _learn(self, t: int, r_own: float, v_own: float, final: bool = False) -> Steps:
         """Update Q[x_{t-1}, a_{t-1}] once the neighbour terms of tick t are here (or time out).
@@ -467,13 +450,10 @@ class Node(Role):
             reward_term = self.grw.pop(t)
         else:
             r_vec = [r_own if k == self.i else _reward(by_index.get(k)) for k in r_cols]
-            reward_term = self._weighted(wr, r_vec)
+            reward_term = ql.weighted_sum_one(wr, r_vec)
         v_vec = [v_own if k == self.i else (0.0 if (m := by_index.get(k)) is None else m.value) for k in v_cols]
-        value_term = self._weighted(wv, v_vec)
-        if self.one is not None:
-            self.one.learn(t - 1, self.s_prev, self.a_prev, reward_term, value_term)
-        else:
-            self.agents.learn(t - 1, self.s_prev, self.a_prev, np.array([[reward_term]]), np.array([[value_term]]))
+        value_term = ql.weighted_sum_one(wv, v_vec)
+        self.table.learn(t - 1, self.s_prev, self.a_prev, reward_term, value_term)
         self.updates += 1
 
 

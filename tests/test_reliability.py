@@ -740,7 +740,7 @@ def test_a_stop_before_the_last_terms_does_not_cut_the_last_update_short(tmp_pat
     rc = run_config(tick_timeout_s=30.0)
     node = Node(offline("node", "D0", rc), rc, "D0")
     node.member_from = dict.fromkeys(node.neighbours, 0)
-    node.s_prev, node.a_prev = 0, 0  # a dense table: the transition as ints (Node.one)
+    node.s_prev, node.a_prev = 0, 0  # the transition, as ints
     t = node.timeline.total
     steps = node._learn(t, 1.0, 2.0, final=True)
     assert next(steps) > 0  # waiting for the neighbours' terms
