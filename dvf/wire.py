@@ -477,11 +477,7 @@ def decode(data: bytes, run: str | None = None, kind: type[Msg] | None = None) -
         kw[name] = value
     if cls in _CHECKED:
         _check_body(cls, kw)
-    # Every field is checked and converted above: fill the frozen dataclass without its __init__ (which
-    # sets each field through object.__setattr__, twice the cost of the checks).
-    msg = object.__new__(cls)
-    msg.__dict__.update(kw)
-    return msg
+    return make(cls, **kw)  # every field is checked and converted above
 
 
 def _header(doc: dict, run: str | None, kind: type[Msg] | None) -> None:
