@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, fields
+from math import isfinite
 from typing import Any, ClassVar, TypeVar
 
 import msgpack
@@ -411,13 +413,17 @@ def _check_body(cls: type[Msg], kw: dict[str, Any]) -> None:
                                     f"{MAX_LOG_DEPTH} deep and {MAX_LOG_ITEMS} items")
 
 
+_new, _set = object.__new__, object.__setattr__
+
+
 def make(cls: type[M], run: str, tick: int, sender: str, **body: Any) -> M:
-    """cls(run, tick, sender, **body) without the frozen dataclass's __init__, at half its cost (a tick's messages).
+    """cls(run, tick, sender, **body) without the frozen dataclass's __init__, at a third of its cost (tick messages).
 
     Every body field must be named (encode reads each); nothing is checked, as __init__ checks nothing either.
     """
-    msg = object.__new__(cls)
-    msg.__dict__.update(run=run, tick=tick, sender=sender, **body)
+    body["run"], body["tick"], body["sender"] = run, tick, sender
+    msg = _new(cls)
+    _set(msg, "__dict__", body)  # the fields as its attributes; a frozen dataclass refuses a plain assignment
     return msg
 
 
@@ -465,6 +471,16 @@ def decode(data: bytes, run: str | None = None, kind: type[Msg] | None = None) -
             and (run is None or hdr_run == run)):
         _header(doc, run, kind)
     kw: dict[str, Any] = {"run": hdr_run, "tick": tick, "sender": sender}
+    fast = _FAST.get(cls)
+    if fast is None or not fast(g, kw):
+        _body(cls, g, kw)
+    msg = _new(cls)
+    _set(msg, "__dict__", kw)  # as make does: every field is checked and converted above
+    return msg
+
+
+def _body(cls: type[Msg], g: Callable[[str, Any], Any], kw: dict[str, Any]) -> None:
+    """Check and convert each body field of a `cls` message into kw, one by one; WireError names the first fault."""
     for name, optional, dec, what in _FIELDS[cls]:
         value = g(name, _MISSING)
         if value is _MISSING:
@@ -477,7 +493,57 @@ def decode(data: bytes, run: str | None = None, kind: type[Msg] | None = None) -
         kw[name] = value
     if cls in _CHECKED:
         _check_body(cls, kw)
-    return make(cls, **kw)  # every field is checked and converted above
+
+
+# The body of a tick's message (Obs, Neighbour, Request: on every tick's path) in one test of the
+# form a sender following the contract gives it: msgpack floats, lists. Each fills kw and returns True
+# only where _body would give the very same fields; on anything else (an int for a float, a fault) it
+# returns False and _body decides. tests/test_wire.py holds the two to the same answers.
+def _obs_fast(g: Callable[[str, Any], Any], kw: dict[str, Any]) -> bool:
+    state, act, reward, final = g("state"), g("act_state", _MISSING), g("reward", _MISSING), g("final")
+    v_own, lines = g("v_own_volt"), g("lines")
+    if not (type(state) is int and (act is None or type(act) is int) and type(final) is bool
+            and (reward is None or type(reward) is float and isfinite(reward))
+            and type(v_own) is float and isfinite(v_own) and type(lines) is list):
+        return False
+    rows = []
+    for x in lines:
+        if not (type(x) is list and len(x) == 3 and type(x[0]) is int and type(x[1]) is float and isfinite(x[1])
+                and type(x[2]) is int):
+            return False
+        rows.append((x[0], x[1], x[2]))
+    kw["state"], kw["act_state"], kw["reward"], kw["final"] = state, act, reward, final
+    kw["v_own_volt"], kw["lines"] = v_own, tuple(rows)
+    return True
+
+
+def _neighbour_fast(g: Callable[[str, Any], Any], kw: dict[str, Any]) -> bool:
+    value, reward = g("value"), g("reward", _MISSING)
+    if not (type(value) is float and isfinite(value)
+            and (reward is None or type(reward) is float and isfinite(reward))):
+        return False
+    kw["value"], kw["reward"] = value, reward
+    return True
+
+
+def _request_fast(g: Callable[[str, Any], Any], kw: dict[str, Any]) -> bool:
+    lines, requests = g("lines"), g("requests")
+    if not (type(lines) is list and type(requests) is list and len(lines) == len(requests)):
+        return False
+    for x in lines:
+        if type(x) is not int:
+            return False
+    for x in requests:
+        if type(x) is not int:  # a bool would pass the value test below
+            return False
+    if not _REQUEST_VALUES.issuperset(requests):
+        return False
+    kw["lines"], kw["requests"] = tuple(lines), tuple(requests)
+    return True
+
+
+_FAST: dict[type[Msg], Callable[[Callable[[str, Any], Any], dict[str, Any]], bool]] = {
+    Obs: _obs_fast, Neighbour: _neighbour_fast, Request: _request_fast}
 
 
 def _header(doc: dict, run: str | None, kind: type[Msg] | None) -> None:

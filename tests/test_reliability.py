@@ -168,6 +168,51 @@ def test_the_decoder_refuses_non_finite_numbers():
         assert e.value.reason == "field-type"
 
 
+def test_the_short_decode_of_a_tick_message_agrees_with_the_field_by_field_one(monkeypatch):
+    """wire._FAST (Obs, Neighbour, Request in a few tests) decides every message as _body does, fields and faults.
+
+    Thousands of messages with fields swapped for other values, dropped or added; each decoded with the
+    short paths and without them: the same message (repr: a float is no int, a tuple no list) or the same fault.
+    """
+    import random
+
+    base = {
+        "obs": {"state": 3, "act_state": None, "reward": -0.5, "final": False, "v_own_volt": 0.97,
+                "lines": [[1, 0.96, 2], [2, 0.95, 0]]},
+        "nb": {"value": -3.25, "reward": None},
+        "req": {"lines": [1, 2], "requests": [-1, 1]},
+    }
+    pool = [0, 1, -1, 2, 7, True, False, None, 1.5, -0.0, 0.97, math.nan, math.inf, -math.inf, "x", [], {}, [1],
+            [1, 2], [-1, 0, 1], [2, 0], [True, 0], [1.0, 0], [[1, 0.96, 2]], [[1, 1, 2]], [[1, 0.96]],
+            [[1, 0.96, 2.0]], [[True, 0.96, 2]], [[1, math.nan, 2]], [[1, "v", 2]], [[1, 0.96, 2], 5], [None]]
+    rng = random.Random(0)
+
+    def outcome(data: bytes):
+        try:
+            return "ok", repr(wire.decode(data, RUN))
+        except wire.WireError as e:
+            return e.reason, str(e)
+
+    fast = dict(wire._FAST)
+    seen = {"ok": 0, "fault": 0}
+    for i in range(6000):
+        kind = ("obs", "nb", "req")[i % 3]
+        body = dict(base[kind])
+        for _ in range(rng.randrange(3)):
+            name = rng.choice([*body, "extra"])
+            if rng.random() < 0.1:
+                body.pop(name, None)
+            else:
+                body[name] = rng.choice(pool)
+        data = msgpack.packb({"v": 1, "k": kind, "run": RUN, "tick": 4, "from": "D1", **body})
+        monkeypatch.setattr(wire, "_FAST", fast)
+        short = outcome(data)
+        monkeypatch.setattr(wire, "_FAST", {})
+        assert short == outcome(data), body
+        seen["ok" if short[0] == "ok" else "fault"] += 1
+    assert min(seen.values()) > 1000  # both kinds of answer were put to the test
+
+
 # ---- 5: the orchestrator survives bad logs and other runs' readies ----------------------------------
 
 
