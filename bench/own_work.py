@@ -1,6 +1,6 @@
 """A node's and the plant's own work per tick: the real roles, each alone in a process, fed from their inbox.
 
-Usage: python bench/own_work.py [--grid B] [--node D1] [--ticks 4000] [--repeat 5] [--against DIR]
+Usage: python bench/own_work.py [--grid B] [--node D1] [--ticks 4000] [--repeat 5] [--against DIR] [--instructions]
 
 Each role runs its whole tick loop (inbox, decoding, checks, its work, puts) as in `dvf up`, with
 its checkpoints as there, on a Zenoh session of its own with nobody listening: what it would
@@ -10,6 +10,9 @@ so nothing but the role's own thread is timed. The figure is main-thread CPU per
 taken off (from the first tick on, and two lengths of run: their difference). What the Zenoh threads cost to bring the
 messages is the floor's (bench/floor.py), not counted here. --against DIR times the checkout at
 DIR (a git worktree of another commit, say) in the same way, alternating with this one.
+--instructions counts the main thread's instructions per tick instead (valgrind's callgrind; the
+feed's own building taken off by timing it alone): a count moves little with the machine's load,
+so two checkouts compare on a noisy machine where CPU times spread 2x.
 """
 
 from __future__ import annotations
@@ -17,8 +20,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -71,8 +76,6 @@ def _feed(role: str, grid: str, name: str, ticks: int, ckpt_dir: str):
 
 def role_cpu_s(role: str, grid: str, name: str, ticks: int) -> float:
     """Main-thread CPU seconds of one role's whole run of `ticks` ticks, fed from its inbox."""
-    import tempfile
-
     from dvf.service import Service, as_steps, drive
     from dvf.transport import TransportConfig, free_tcp_endpoint
 
@@ -116,6 +119,37 @@ def per_tick_us(role: str, grid: str, name: str, ticks: int, checkout: Path) -> 
     return (out[1] - out[0]) / (ticks - ticks // 4) * 1e6
 
 
+def _main_thread_instructions(args: list[str], checkout: Path) -> int:
+    """Instructions the main thread of `python bench/own_work.py ARGS` executes, counted by valgrind's callgrind."""
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "cg.out"
+        p = subprocess.run(["valgrind", "--tool=callgrind", "--separate-threads=yes", f"--callgrind-out-file={out}",
+                            sys.executable, __file__, *args],
+                           env={**os.environ, "PYTHONPATH": str(checkout), "PYTHONHASHSEED": "0"}, cwd=checkout,
+                           capture_output=True, text=True, check=False)
+        if p.returncode != 0:
+            raise SystemExit(f"the run in {checkout} under valgrind failed: {p.stderr.strip().splitlines()[-1:]}")
+        for line in (Path(d) / "cg.out-01").read_text().splitlines():  # thread 1: the main thread
+            if line.startswith(("totals:", "summary:")):
+                return int(line.split()[1])
+    raise SystemExit("callgrind wrote no total for the main thread")
+
+
+def instructions_per_tick(role: str, grid: str, name: str, ticks: int, checkout: Path) -> float:
+    """Main-thread instructions per tick: two run lengths, less the same two lengths of building the feed alone.
+
+    Counted, not timed: the same code gives nearly the same count on a quiet or a busy machine.
+    """
+    def count(n: int, *extra: str) -> int:
+        return _main_thread_instructions(["--child", role, "--grid", grid, "--node", name, "--ticks", str(n), *extra],
+                                         checkout)
+
+    short = ticks // 4
+    run = count(ticks) - count(short)
+    feed = count(ticks, "--feed-only") - count(short, "--feed-only")
+    return (run - feed) / (ticks - short)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grid", default="B")
@@ -124,15 +158,34 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=5, help="measurements of each checkout (alternating)")
     ap.add_argument("--against", help="another checkout to time the same way, alternating with this one")
     ap.add_argument("--roles", default="node,plant", help="node, plant or both")
+    ap.add_argument("--instructions", action="store_true",
+                    help="count the main thread's instructions per tick under valgrind instead of timing its CPU "
+                         "(deterministic on a noisy machine; try --ticks 2000)")
     ap.add_argument("--child", choices=("node", "plant"), help=argparse.SUPPRESS)
+    ap.add_argument("--feed-only", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.child and a.feed_only:
+        with tempfile.TemporaryDirectory() as d:
+            _feed(a.child, a.grid, a.node, a.ticks, d)
+        return
     if a.child:
         print(json.dumps({"cpu_s": role_cpu_s(a.child, a.grid, a.node, a.ticks)}))
         return
+    if a.instructions and shutil.which("valgrind") is None:
+        raise SystemExit("--instructions needs valgrind on the PATH (apt-get install valgrind)")
     checkouts = [ROOT] + ([Path(a.against).resolve()] if a.against else [])
     for role in a.roles.split(","):
         for c in checkouts:  # once untimed: numba's cache of each checkout is then written
             per_tick_us(role, a.grid, a.node, 8, c)
+        if a.instructions:
+            what = f"node {a.node}" if role == "node" else "the plant"
+            counts = {c: instructions_per_tick(role, a.grid, a.node, a.ticks, c) for c in checkouts}
+            for c, n in counts.items():
+                print(f"grid {a.grid}, {what}, {c}: main-thread instructions per tick {n:,.0f}")
+            if a.against:
+                print(f"grid {a.grid}, {what}: {checkouts[1].name} / this checkout "
+                      f"{counts[checkouts[1]] / counts[ROOT]:.3f}")
+            continue
         got: dict[Path, list[float]] = {c: [] for c in checkouts}
         for _ in range(a.repeat):
             for c in checkouts:
