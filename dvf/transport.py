@@ -31,7 +31,7 @@ class TransportConfig:
     config_file: str | None = None  # a zenoh JSON5 config applied first (TLS, ACL, credentials)
     health_file: str | None = None  # a file touched every second while connected (container health checks)
     # threads; Zenoh's receiving threads in this process (its rx runtime; zenoh's own default is 2). One
-    # took 5 % less CPU and wall time over a whole run on 2 cores (README "Speed"). $ZENOH_RUNTIME, if
+    # took 5 % less CPU and wall time over a whole run on 2 cores (README "Running distributed"). $ZENOH_RUNTIME, if
     # set, decides instead.
     rx_threads: int = 1
 

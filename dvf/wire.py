@@ -498,7 +498,7 @@ def _body(cls: type[Msg], g: Callable[[str, Any], Any], kw: dict[str, Any]) -> N
 # The body of a tick's message (Obs, Neighbour, Request: on every tick's path) in one test of the
 # form a sender following the contract gives it: msgpack floats, lists. Each fills kw and returns True
 # only where _body would give the very same fields; on anything else (an int for a float, a fault) it
-# returns False and _body decides. tests/test_wire.py holds the two to the same answers.
+# returns False and _body decides. tests/test_reliability.py holds the two to the same answers.
 def _obs_fast(g: Callable[[str, Any], Any], kw: dict[str, Any]) -> bool:
     state, act, reward, final = g("state"), g("act_state", _MISSING), g("reward", _MISSING), g("final")
     v_own, lines = g("v_own_volt"), g("lines")
