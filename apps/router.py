@@ -16,9 +16,8 @@ def main(tc: TransportConfig) -> int:
     install_signal_handlers()
     # A config file (TLS, users, ACL) brings its own endpoints; otherwise listen on 7447.
     listen = tc.listen or (() if tc.config_file else ("tcp/0.0.0.0:7447",))
-    # zenoh's own two receiving threads: a router runs no Python per message (TransportConfig.rx_threads).
     session = open_session(TransportConfig(mode="router", listen=listen, connect=tc.connect, lease_ms=tc.lease_ms,
-                                           config_file=tc.config_file, rx_threads=2))
+                                           config_file=tc.config_file))
     print(f"dvf router: routing ({', '.join(listen) or tc.config_file})", flush=True)
     heartbeat, idle = Heartbeat(tc.health_file), threading.Event()
     try:

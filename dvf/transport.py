@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import secrets
 import socket
 import time
@@ -30,10 +29,6 @@ class TransportConfig:
     connect_timeout_s: float = 10.0  # s; how long to wait for a connect endpoint to answer
     config_file: str | None = None  # a zenoh JSON5 config applied first (TLS, ACL, credentials)
     health_file: str | None = None  # a file touched every second while connected (container health checks)
-    # threads; Zenoh's receiving threads in this process (its rx runtime; zenoh's own default is 2). One
-    # took 5 % less CPU and wall time over a whole run on 2 cores (README "Running distributed"). $ZENOH_RUNTIME, if
-    # set, decides instead.
-    rx_threads: int = 1
 
 
 def zenoh_config(tc: TransportConfig) -> zenoh.Config:
@@ -57,16 +52,8 @@ def zenoh_config(tc: TransportConfig) -> zenoh.Config:
     return conf
 
 
-def zenoh_runtime(tc: TransportConfig) -> None:
-    """Size Zenoh's rx runtime through $ZENOH_RUNTIME, unless that is set (read when the first link opens)."""
-    if tc.rx_threads < 1:
-        raise TransportError(f"rx_threads {tc.rx_threads}: give 1 or more")
-    os.environ.setdefault("ZENOH_RUNTIME", f"(rx: (worker_threads: {int(tc.rx_threads)}))")
-
-
 def open_session(tc: TransportConfig) -> zenoh.Session:
     """Open a session; with connect endpoints, wait until one answers or raise TransportError."""
-    zenoh_runtime(tc)
     try:
         session = zenoh.open(zenoh_config(tc))
     except TransportError:

@@ -7,7 +7,6 @@ import queue
 import shutil
 import signal
 import subprocess
-import sys
 import time
 
 import pytest
@@ -178,34 +177,3 @@ def test_dvf_watch_shows_a_running_grid(tmp_path):
         assert "ticks/s" in last and "node/D2" in last and "plant/plant" in last and "V =" in last
     finally:
         stop_group(up, signal.SIGINT)
-
-
-_RX_THREADS = """
-import os, sys, time
-from dvf.transport import TransportConfig, free_tcp_endpoint, has_links, open_session
-ep = free_tcp_endpoint()
-a = open_session(TransportConfig(listen=(ep,)))
-b = open_session(TransportConfig(connect=(ep,), listen=(free_tcp_endpoint(),)))
-names = []
-deadline = time.monotonic() + 10
-while time.monotonic() < deadline and not any(n.startswith("rx-") for n in names):
-    names = [open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")]
-    time.sleep(0.05)
-time.sleep(0.5)  # a second receiving thread, if any, starts with the first
-names = [open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")]
-print(sum(n.startswith("rx-") for n in names), os.environ["ZENOH_RUNTIME"])
-"""
-
-
-@pytest.mark.distributed
-@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="needs /proc to name a process's threads")
-@pytest.mark.parametrize(("given", "threads"), [(None, 1), ("(rx: (worker_threads: 2))", 2)])
-def test_a_process_receives_on_one_zenoh_thread_unless_zenoh_runtime_says_otherwise(given, threads):
-    """TransportConfig.rx_threads (1) sizes Zenoh's rx runtime; a $ZENOH_RUNTIME of the user's decides instead."""
-    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"} | ({} if given is None
-                                                                            else {"ZENOH_RUNTIME": given})
-    p = subprocess.run([sys.executable, "-c", _RX_THREADS], capture_output=True, text=True, timeout=60, cwd=ROOT,
-                       env=env)
-    assert p.returncode == 0, p.stderr
-    count, runtime = p.stdout.split(" ", 1)
-    assert int(count) == threads and runtime.strip() == (given or "(rx: (worker_threads: 1))")
