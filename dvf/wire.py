@@ -416,15 +416,20 @@ def _check_body(cls: type[Msg], kw: dict[str, Any]) -> None:
 _new, _set = object.__new__, object.__setattr__
 
 
+def _filled(cls: type[M], fields: dict[str, Any]) -> M:
+    """A `cls` message whose attributes are `fields` (run, tick, sender and every body field), without __init__."""
+    msg = _new(cls)
+    _set(msg, "__dict__", fields)  # a frozen dataclass refuses a plain assignment
+    return msg
+
+
 def make(cls: type[M], run: str, tick: int, sender: str, **body: Any) -> M:
     """cls(run, tick, sender, **body) without the frozen dataclass's __init__, at a third of its cost (tick messages).
 
     Every body field must be named (encode reads each); nothing is checked, as __init__ checks nothing either.
     """
     body["run"], body["tick"], body["sender"] = run, tick, sender
-    msg = _new(cls)
-    _set(msg, "__dict__", body)  # the fields as its attributes; a frozen dataclass refuses a plain assignment
-    return msg
+    return _filled(cls, body)
 
 
 _NAMES: dict[type[Msg], tuple[str, ...]] = {cls: tuple(name for name, _, _ in spec) for cls, spec in _SPECS.items()}
@@ -474,9 +479,7 @@ def decode(data: bytes, run: str | None = None, kind: type[Msg] | None = None) -
     fast = _FAST.get(cls)
     if fast is None or not fast(g, kw):
         _body(cls, g, kw)
-    msg = _new(cls)
-    _set(msg, "__dict__", kw)  # as make does: every field is checked and converted above
-    return msg
+    return _filled(cls, kw)  # every field is checked and converted above
 
 
 def _body(cls: type[Msg], g: Callable[[str, Any], Any], kw: dict[str, Any]) -> None:
