@@ -313,6 +313,11 @@ class Orchestrator(Role):
             if now - last_progress > self.rc.stall_s:
                 if not plant_alive and now - last_progress < self.rc.start_timeout_s:
                     continue  # the plant is gone: give it until the start timeout to come back
+                if not plant_alive:
+                    raise OrchestratorError(
+                        f"the plant left at tick {self.done} and did not come back within "
+                        f"{self.rc.start_timeout_s:g} s; start it again (dvf up writes its argv in pids.json), "
+                        f"or continue the whole run later with dvf up --resume DIR")
                 raise OrchestratorError(f"no tick completed for {self.rc.stall_s:g} s (stuck at tick {self.done}); "
                                         f"is the plant process alive? see events.jsonl")
         bar.close()

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers import alive, wait_until, write_grid
+from tests.helpers import PROCESS_LOGS, alive, wait_until, write_grid
 
 
 @pytest.fixture
@@ -20,6 +20,32 @@ def grid_file(tmp_path):
         return write_grid(tmp_path, body, name)
 
     return make
+
+
+# ---- a failing test shows what its background processes printed --------------------------------------
+TAIL_LINES = 30
+
+
+@pytest.fixture(autouse=True)
+def _fresh_process_logs():
+    PROCESS_LOGS.clear()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):  # noqa: ARG001
+    """Append the last lines of each background process's output (tests/helpers.py) to a failure's report."""
+    report = (yield).get_result()
+    if report.failed and report.when in ("call", "teardown"):
+        files = [f for p in dict.fromkeys(PROCESS_LOGS) for f in (sorted(p.glob("*.log")) if p.is_dir() else [p])]
+        for path in files:
+            try:
+                lines = path.read_text(errors="replace").splitlines()
+            except OSError as e:
+                lines = [f"(unreadable: {e})"]
+            if not lines:
+                continue
+            report.sections.append((f"output of {path.name} (last {TAIL_LINES} lines)",
+                                    "\n".join(lines[-TAIL_LINES:])))
 
 
 # ---- no process outlives the session ----------------------------------------------------------------

@@ -191,10 +191,30 @@ def alive(pid: int) -> bool:
         return False
 
 
+# The output of the processes a test starts in the background: kept in files beside the run's
+# directory (dvf up's children write theirs to OUT/logs/), and their last lines shown with the test's
+# failure (tests/conftest.py), so a failing process's one-line reason is not lost.
+PROCESS_LOGS: list[Path] = []  # files, and directories of *.log files
+
+
+def output_path(out: Path, what: str = "up") -> Path:
+    """Where the output of a background process of the run in `out` goes ("up": dvf up's, "ROLE-ID": a restart's)."""
+    return out.parent / f"{out.name}.{what}.log"
+
+
+def _output_file(out: Path, what: str):
+    """output_path(out, what), opened for appending and shown if the test fails."""
+    path = output_path(out, what)
+    PROCESS_LOGS.append(path)
+    return path.open("ab")
+
+
 def start_up(out: Path, *args: str) -> subprocess.Popen:
-    """`dvf up ARGS --out OUT` in its own process group (stop it with stop_group), output discarded."""
-    return subprocess.Popen([*DVF, "up", *args, "--out", str(out)], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+    """`dvf up ARGS --out OUT` in its own process group (stop it with stop_group), output in OUT.up.log."""
+    PROCESS_LOGS.append(out / "logs")
+    with _output_file(out, "up") as f:
+        return subprocess.Popen([*DVF, "up", *args, "--out", str(out)], cwd=ROOT, stdout=f, stderr=subprocess.STDOUT,
+                                start_new_session=True)
 
 
 def stop_group(p: subprocess.Popen, sig: int = signal.SIGKILL, timeout: float = 30.0) -> None:
@@ -318,12 +338,14 @@ class Run:
     """A `dvf up` in its own process group plus the processes restarted by hand; all killed on exit."""
 
     def __init__(self, out: Path, *args: str) -> None:
+        self.out = out
         self.up = start_up(out, *args)
         self.restarted: list[subprocess.Popen] = []
 
     def restart(self, row: dict) -> subprocess.Popen:
-        """Start a process again with its command line from pids.json."""
-        p = subprocess.Popen(row["argv"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        """Start a process again with its command line from pids.json (output in OUT.ROLE-ID.log)."""
+        with _output_file(self.out, f"{row['role']}-{row['id']}") as f:
+            p = subprocess.Popen(row["argv"], cwd=ROOT, stdout=f, stderr=subprocess.STDOUT)
         self.restarted.append(p)
         return p
 

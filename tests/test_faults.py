@@ -23,6 +23,7 @@ from tests.helpers import (
     flag_value,
     last_tick,
     logged,
+    output_path,
     pid_of,
     publish_forgeries,
     read_events,
@@ -166,6 +167,23 @@ def test_the_plant_killed_and_restarted_resumes_from_its_checkpoint(tmp_path):
         assert_every_tick_has_its_cost(tmp_path, summary)
         rewinds = [e for e in read_events(tmp_path) if e["event"] == "rewind"]
         assert len({e["who"] for e in rewinds}) == 4  # every node followed the plant back
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_a_plant_that_leaves_for_good_ends_the_run_in_one_line_that_says_how_to_go_on(tmp_path):
+    """The plant stopped (SIGTERM) and not started again: after the start timeout the orchestrator says so."""
+    up = start_up(tmp_path, "--grid", "B", "--learn-steps", "100000", "--eval-steps", "0", "--start-timeout", "20")
+    try:
+        assert wait_until(lambda: last_tick(tmp_path) > 300, 90), "run did not get going"
+        os.kill(pid_of(tmp_path, "plant")["pid"], signal.SIGTERM)
+        assert up.wait(timeout=120) == 2
+    finally:
+        stop_group(up)
+    lines = output_path(tmp_path).read_text().strip().splitlines()
+    assert len(lines) >= 1 and lines[-1].startswith("dvf orchestrator: error: the plant left at tick "), lines[-3:]
+    assert "within 20 s" in lines[-1] and "pids.json" in lines[-1] and "dvf up --resume" in lines[-1]
+    assert (tmp_path / "checkpoints" / "plant.ckpt").exists()  # what it learned is kept for the resume
 
 
 @pytest.mark.timeout(240)
