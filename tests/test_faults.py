@@ -44,7 +44,8 @@ def q_sha_of_checkpoint(path: Path) -> str:
 
 @pytest.mark.timeout(240)
 def test_kill_9_and_rejoin_a_node(tmp_path):
-    with Run(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "12000", "--eval-steps", "0",
+    # 5000 ticks: D1 is killed after tick 900 and rejoins near tick 1400 here.
+    with Run(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "5000", "--eval-steps", "0",
              "--checkpoint-every", "300") as run:
         assert wait_until(lambda: last_tick(tmp_path) > 900, 90), "run did not get going"
         victim = pid_of(tmp_path, "D1")
@@ -72,7 +73,7 @@ def test_kill_9_and_rejoin_a_node(tmp_path):
         restarted.wait(timeout=30)
         summary = read_summary(tmp_path)
         held = [e for e in read_events(tmp_path) if e["event"] == "cost" and "D1" in e.get("held", [])]
-        assert 0 < len(held) < 12000
+        assert 0 < len(held) < 5000
         assert summary["nodes"]["D1"]["updates"] > 0
         print(f"loss detected in {detect_s * 1000:.1f} ms; rejoined {rejoin_s:.2f} s after the restart "
               f"(process start included); {len(held)} ticks held while D1 was away")
@@ -80,8 +81,8 @@ def test_kill_9_and_rejoin_a_node(tmp_path):
 
 @pytest.mark.timeout(240)
 def test_sigterm_saves_the_table_and_a_restart_restores_it(tmp_path):
-    with Run(tmp_path, "--grid", "B", "--algorithm", "dreward", "--learn-steps", "8000", "--eval-steps", "0") as run:
-        assert wait_until(lambda: last_tick(tmp_path) > 600, 90)
+    with Run(tmp_path, "--grid", "B", "--algorithm", "dreward", "--learn-steps", "4000", "--eval-steps", "0") as run:
+        assert wait_until(lambda: last_tick(tmp_path) > 600, 90)  # D2 is back near tick 900 here
         victim = pid_of(tmp_path, "D2")
         os.kill(victim["pid"], signal.SIGTERM)
         assert wait_until(lambda: not alive(victim["pid"]), 15)
@@ -113,7 +114,7 @@ def test_chaos_random_kills_restarts_and_bursts_of_bad_messages(tmp_path):
     stop, sent = threading.Event(), [0]
     faults = []
     th = None
-    with Run(tmp_path, "--grid", "D", "--algorithm", "dvf", "--learn-steps", "9000", "--eval-steps", "0",
+    with Run(tmp_path, "--grid", "D", "--algorithm", "dvf", "--learn-steps", "4000", "--eval-steps", "0",
              "--checkpoint-every", "200", "--tick-timeout", "2") as run:
         try:
             assert wait_until(lambda: last_tick(tmp_path) > 300, 90), "run did not get going"
@@ -133,7 +134,7 @@ def test_chaos_random_kills_restarts_and_bursts_of_bad_messages(tmp_path):
                 current[victim] = {**row, "pid": run.restart(row).pid}
                 faults.append((victim, sha))
                 assert wait_until(lambda v=victim, n=earlier: len(logged(tmp_path, "restore", who=f"node/{v}")) > n, 30)
-            assert run.up.wait(timeout=420) == 0  # 9000 ticks of grid D under faults: 130 s here
+            assert run.up.wait(timeout=420) == 0  # 4000 ticks of grid D; the third rejoin comes near tick 900
         finally:
             stop.set()
             if th is not None:
@@ -188,7 +189,7 @@ def test_a_plant_that_leaves_for_good_ends_the_run_in_one_line_that_says_how_to_
 
 @pytest.mark.timeout(240)
 def test_a_stopped_run_resumes_with_dvf_up_resume(tmp_path):
-    up = start_up(tmp_path, "--grid", "B", "--algorithm", "dreward", "--learn-steps", "5000", "--eval-steps", "1000",
+    up = start_up(tmp_path, "--grid", "B", "--algorithm", "dreward", "--learn-steps", "3000", "--eval-steps", "500",
                   "--checkpoint-every", "500")
     try:
         assert wait_until(lambda: last_tick(tmp_path) > 1500, 90), "run did not get going"
@@ -206,7 +207,7 @@ def test_a_stopped_run_resumes_with_dvf_up_resume(tmp_path):
     ev = read_events(tmp_path)
     who = {e["who"] for e in ev if e["event"] == "restore"}
     assert {"plant/plant", "orchestrator/orchestrator", "node/D0", "node/D3"} <= who
-    assert last_tick(tmp_path) == 5999 and stopped_at < 5999
+    assert last_tick(tmp_path) == 3499 and stopped_at < 3499
 
 
 def test_resume_without_a_run_is_one_clear_line(tmp_path):
@@ -216,7 +217,7 @@ def test_resume_without_a_run_is_one_clear_line(tmp_path):
 
 @pytest.mark.timeout(240)
 def test_the_orchestrator_killed_and_restarted_finishes_the_run(tmp_path):
-    with Run(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "5000", "--eval-steps", "1000",
+    with Run(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "3000", "--eval-steps", "500",
              "--checkpoint-every", "300") as run:
         assert wait_until(lambda: last_tick(tmp_path) > 1200, 90), "run did not get going"
         orch = pid_of(tmp_path, "orchestrator")

@@ -181,7 +181,7 @@ def test_a_killed_group_restarted_gives_the_cost_series_of_a_run_without_fault(t
 @pytest.mark.timeout(300)
 def test_sigterm_ends_a_group_with_every_table_saved_and_it_rejoins(tmp_path):
     args = list(ARGS)
-    args[args.index("--learn-steps") + 1] = "12000"  # long enough to see the group leave, come back and restore
+    args[args.index("--learn-steps") + 1] = "5000"  # to see the group leave, come back (near tick 1230 here), restore
     with Run(tmp_path, *args) as run:
         assert wait_until(lambda: last_tick(tmp_path) > 600, 120), "the run did not get going"
         row = pid_of(tmp_path, "D2-D3")

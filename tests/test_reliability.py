@@ -455,7 +455,7 @@ def test_a_role_process_ends_even_with_a_non_daemon_thread_left(tmp_path):
 def test_a_second_instance_of_a_running_node_is_refused_and_the_run_is_unharmed(tmp_path):
     """Finding 6 on a whole grid: a second D0 started beside the running one refuses in one line; nothing mixes."""
     # Long enough that the run outlasts the twin's start and its DUPLICATE_GRACE_S (else the real D0 ends first).
-    learn, evals = 15000, 500
+    learn, evals = 8000, 500  # the twin is gone near tick 2000 here
     up = start_up(tmp_path, "--grid", "B", "--learn-steps", str(learn), "--eval-steps", str(evals))
     try:
         assert started(tmp_path, tick=200)
