@@ -16,8 +16,9 @@ def main(tc: TransportConfig) -> int:
     install_signal_handlers()
     # A config file (TLS, users, ACL) brings its own endpoints; otherwise listen on 7447.
     listen = tc.listen or (() if tc.config_file else ("tcp/0.0.0.0:7447",))
+    # Zenoh's own threads (zenoh_runtime None): a router of many links is no 2-core tick's process.
     session = open_session(TransportConfig(mode="router", listen=listen, connect=tc.connect, lease_ms=tc.lease_ms,
-                                           config_file=tc.config_file))
+                                           config_file=tc.config_file, zenoh_runtime=None))
     print(f"dvf router: routing ({', '.join(listen) or tc.config_file})", flush=True)
     heartbeat, idle = Heartbeat(tc.health_file), threading.Event()
     try:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import secrets
 import socket
 import time
@@ -18,6 +19,13 @@ class TransportError(DvfError, RuntimeError):
     """A session that cannot be opened or cannot reach its peers; the message names the fix."""
 
 
+# Zenoh's runtimes, in its $ZENOH_RUNTIME syntax (RON): receiving, accepting, connecting and the
+# session's own tasks on one worker thread, sending on its own. Zenoh's default is five runtimes of six
+# threads, and a message that arrives wakes two of them (the socket's reactor, then the receiving
+# task); on 2 cores a run of grid B took 15 % less CPU and 18 % more ticks/s this way (README "Speed").
+ONE_WORKER = "(rx: (worker_threads: 1), acc: (handover: rx), net: (handover: rx), app: (handover: rx))"
+
+
 @dataclass(frozen=True)
 class TransportConfig:
     """How a process joins the Zenoh network."""
@@ -29,6 +37,9 @@ class TransportConfig:
     connect_timeout_s: float = 10.0  # s; how long to wait for a connect endpoint to answer
     config_file: str | None = None  # a zenoh JSON5 config applied first (TLS, ACL, credentials)
     health_file: str | None = None  # a file touched every second while connected (container health checks)
+    # Zenoh's threads ($ZENOH_RUNTIME syntax), set in this process's environment before its first session
+    # unless $ZENOH_RUNTIME is set already (which then decides); None keeps zenoh's own default.
+    zenoh_runtime: str | None = ONE_WORKER
 
 
 def zenoh_config(tc: TransportConfig) -> zenoh.Config:
@@ -54,6 +65,8 @@ def zenoh_config(tc: TransportConfig) -> zenoh.Config:
 
 def open_session(tc: TransportConfig) -> zenoh.Session:
     """Open a session; with connect endpoints, wait until one answers or raise TransportError."""
+    if tc.zenoh_runtime:  # read by zenoh when it first starts a runtime, so before the first session
+        os.environ.setdefault("ZENOH_RUNTIME", tc.zenoh_runtime)
     try:
         session = zenoh.open(zenoh_config(tc))
     except TransportError:

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import signal
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -159,3 +161,43 @@ def test_unknown_node_id_is_one_clear_line():
     p = subprocess.run([*DVF, "node", "--id", "D9", "--grid", "B"], capture_output=True, text=True, timeout=30,
                        cwd=ROOT)
     assert p.returncode == 2 and "no distributor 'D9'" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+# Run in a fresh interpreter: zenoh reads $ZENOH_RUNTIME once, when its first runtime starts.
+THREADS_OF_A_SESSION = """
+import json, os, sys, time
+from dvf.transport import TransportConfig, free_tcp_endpoint, open_session
+kw = json.loads(sys.argv[1])
+ep = free_tcp_endpoint()
+a = open_session(TransportConfig(listen=(ep,), **kw))
+b = open_session(TransportConfig(connect=(ep,), **kw))  # a link accepted by one, made by the other
+got = []
+sub = a.declare_subscriber("threads/x", lambda s: got.append(1))
+pub = b.declare_publisher("threads/x")
+deadline = time.monotonic() + 10
+while len(got) < 10 and time.monotonic() < deadline:  # until samples flow (the subscription is known to b)
+    pub.put(b"x")
+    time.sleep(0.01)
+print(json.dumps(sorted(open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task"))))
+b.close()
+a.close()  # which ends the thread that runs the subscriber's callback
+"""
+
+
+def session_threads(env_runtime: str | None, **tc) -> set[str]:
+    """The runtime names ("rx", "acc", ...) of the Zenoh threads of a process with two linked sessions."""
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if env_runtime is not None:
+        env["ZENOH_RUNTIME"] = env_runtime
+    p = subprocess.run([sys.executable, "-c", THREADS_OF_A_SESSION, json.dumps(tc)], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr[-2000:]
+    names = json.loads(p.stdout.strip().splitlines()[-1])
+    return {n.rsplit("-", 1)[0] for n in names if "-" in n}
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="thread names from /proc")
+def test_a_process_runs_zenoh_on_one_worker_and_a_sender_unless_told_otherwise():
+    assert session_threads(None) == {"rx", "tx"}  # accepting, connecting and the app's tasks handed to rx
+    assert {"acc", "net", "app"} <= session_threads(None, zenoh_runtime=None)  # zenoh's own default
+    assert {"acc", "net", "app"} <= session_threads("(rx: (worker_threads: 2))")  # the user's setting decides
