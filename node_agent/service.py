@@ -129,9 +129,12 @@ class Node(Role):
                                                                               int(a["a_prev"][0, 0]))
             self.updates = int(meta["updates"])
         self.t = tick
-        # Anything kept from tick `tick` on is what the replay sends again (every message is a pure function
-        # of its tick and sender), so it stays.
-        self.obs = {k: m for k, m in self.obs.items() if k >= tick}
+        # A neighbour's value kept from tick `tick` on is what the replay sends again (every message is a
+        # pure function of its tick and sender), so it stays. An observation does not: acting on one kept
+        # from before would send this tick's request before the plant is back at this tick, and the plant
+        # drops a request of a tick it is not collecting (the run would stall there). The plant publishes
+        # every observation of the replay again, from `tick` on.
+        self.obs = {}
         self.nb = {k: m for k, m in self.nb.items() if k >= tick}
         self.grw = {k: m for k, m in self.grw.items() if k >= tick}
         self.svc.log(tick, "restore", checkpoint_tick=tick, updates=self.updates, q_sha256=self.q_sha256())

@@ -11,6 +11,12 @@ import subprocess
 
 import pytest
 
+from dvf import wire
+from dvf.config import ExperimentConfig, RunConfig
+from dvf.service import Service, drive
+from dvf.transport import TransportConfig, free_tcp_endpoint
+from node_agent.service import Node
+from plant.grid import load_grid
 from tests.helpers import (
     DVF,
     ROOT,
@@ -115,3 +121,27 @@ def test_exact_recovery_needs_periodic_checkpoints():
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "--checkpoint-every > 0" in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
+
+
+def test_a_node_rolled_back_acts_only_on_what_the_plant_publishes_again(tmp_path):
+    """After a rollback a node keeps its neighbours' values of the ticks to come (the replay sends the same),
+    but no observation: acting on one kept from before the fault sent that tick's request while the plant
+    was still collecting the tick before, and the plant drops a request of a tick it is not collecting, so
+    the run stalled at the tick where the fault had stopped it (seen in full test runs, about 20 ticks
+    after the snapshot)."""
+    g = load_grid("B")
+    rc = RunConfig.of(g, "dvf", 0, ExperimentConfig(), "rollback", checkpoint_dir=str(tmp_path),
+                      checkpoint_every=EVERY, recovery="exact")
+    with Service(TransportConfig(listen=(free_tcp_endpoint(),)), rc.run_id, "node", "D1") as svc:
+        node = Node(svc, rc, "D1")
+        lines = tuple((int(li), 1.0, 2) for li in g.line_ids[:2])
+        for t in (0, 1):  # the fault came while this node waited for its neighbours' values of tick 0
+            node.obs[t] = wire.make(wire.Obs, rc.run_id, t, "plant", state=0, act_state=None, reward=None,
+                                    final=False, v_own_volt=1.0, lines=lines)
+        node.nb[0] = {"D0": wire.make(wire.Neighbour, rc.run_id, 0, "D0", value=-1.0, reward=None)}
+        node.t = 1
+        node.rollback_to(0)
+        assert node.t == 0 and node.obs == {}
+        assert set(node.nb) == {0} and set(node.nb[0]) == {"D0"}
+        # Its next observation is the plant's again: until one comes, it waits (here: gives up at once).
+        assert not drive(node.wait_steps(lambda: 0 in node.obs, 0.05), svc)
