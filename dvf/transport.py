@@ -22,7 +22,8 @@ class TransportError(DvfError, RuntimeError):
 # Zenoh's runtimes, in its $ZENOH_RUNTIME syntax (RON): receiving, accepting, connecting and the
 # session's own tasks on one worker thread, sending on its own. Zenoh's default is five runtimes of six
 # threads, and a message that arrives wakes two of them (the socket's reactor, then the receiving
-# task); on 2 cores a run of grid B took 15 % less CPU and 18 % more ticks/s this way (README "Speed").
+# task); on 2 cores a run of grid B took 15 % less CPU and 18 % more ticks/s this way (README
+# "Running distributed").
 ONE_WORKER = "(rx: (worker_threads: 1), acc: (handover: rx), net: (handover: rx), app: (handover: rx))"
 
 
