@@ -311,9 +311,9 @@ class Orchestrator(Role):
                 self._ctl("resend", self.done)
                 self.events.write("resend", tick=self.done)
             if now - last_progress > self.rc.stall_s:
-                if not plant_alive and now - last_progress < self.rc.start_timeout_s:
-                    continue  # the plant is gone: give it until the start timeout to come back
                 if not plant_alive:
+                    if now - last_progress < self.rc.start_timeout_s:
+                        continue  # the plant is gone: give it until the start timeout to come back
                     raise OrchestratorError(
                         f"the plant left at tick {self.done} and did not come back within "
                         f"{self.rc.start_timeout_s:g} s; start it again (dvf up writes its argv in pids.json), "
