@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import heapq
 import os
@@ -60,15 +61,34 @@ class Item(NamedTuple):
 SHARED = -1  # an item's owner when it is a sample of a group's shared subscription (its tag is the key)
 
 
+# A thread that Python did not start (zenoh's, through PyO3) gets a new Python thread state each time it
+# takes the GIL and loses it again on release: for every sample, a 16 KiB frame stack mapped and
+# unmapped, and each unmap a TLB shootdown on the other cores. Kept for the thread's life instead (one
+# PyGILState_Ensure never released), grid B on 2 cores ran 24 % more ticks/s on 22 % less CPU (README
+# "Running distributed"). A threading.local lives as long as the thread state, so it tells which have.
+_KEPT = threading.local()
+
+
+def _keep_thread_state() -> None:
+    """Make the calling thread's Python thread state last as long as the thread (once per thread)."""
+    if getattr(_KEPT, "kept", False):
+        return
+    _KEPT.kept = True
+    if sys.implementation.name == "cpython":
+        ctypes.pythonapi.PyGILState_Ensure()
+
+
 @defers_signals
 def _on_sample(q: queue.SimpleQueue[Item], tag: str, owner: int, s: zenoh.Sample) -> None:
     """A subscription's zenoh callback: enqueue the sample's bytes (no decoding or numpy in zenoh's threads)."""
+    _keep_thread_state()
     q.put(Item(tag, str(s.key_expr), s.payload.to_bytes(), False, owner))
 
 
 @defers_signals
 def _on_token(q: queue.SimpleQueue[Item], tag: str, owner: int, s: zenoh.Sample) -> None:
     """A liveliness subscription's zenoh callback: enqueue a join, or a leave as a delete."""
+    _keep_thread_state()
     q.put(Item(tag, str(s.key_expr), b"", s.kind == zenoh.SampleKind.DELETE, owner))
 
 

@@ -196,6 +196,42 @@ def session_threads(env_runtime: str | None, **tc) -> set[str]:
     return {n.rsplit("-", 1)[0] for n in names if "-" in n}
 
 
+# A callback of our own beside a service's subscription: both run on zenoh's one receiving thread.
+STATE_OF_A_CALLBACK_THREAD = """
+import json, threading, time
+import zenoh
+from dvf.service import Service
+from dvf.transport import TransportConfig, free_tcp_endpoint
+ep = free_tcp_endpoint()
+mine, seen = threading.local(), []
+
+def count(sample):
+    mine.n = getattr(mine, "n", 0) + 1  # a threading.local lasts as long as the Python thread state
+    seen.append(mine.n)
+
+with Service(TransportConfig(listen=(ep,)), "t", "a", "a") as a, \\
+        Service(TransportConfig(connect=(ep,)), "t", "b", "b") as b:
+    a.subscribe("t/x", "x")
+    sub = a.session.declare_subscriber("t/x", zenoh.handlers.Callback(count, indirect=False))
+    deadline = time.monotonic() + 10
+    while len(seen) < 20 and time.monotonic() < deadline:
+        b.session.put("t/x", b"x")
+        time.sleep(0.01)
+    sub.undeclare()
+print(json.dumps(seen))
+"""
+
+
+def test_a_zenoh_thread_keeps_its_python_thread_state_from_one_sample_to_the_next():
+    p = subprocess.run([sys.executable, "-c", STATE_OF_A_CALLBACK_THREAD], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 0, p.stderr[-2000:]
+    seen = json.loads(p.stdout.strip().splitlines()[-1])
+    assert len(seen) >= 20
+    # A fresh state per sample would count 1 every time; the thread's one state counts on from its first.
+    assert seen[-1] - seen[0] == len(seen) - 1, seen
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="thread names from /proc")
 def test_a_process_runs_zenoh_on_one_worker_and_a_sender_unless_told_otherwise():
     assert session_threads(None) == {"rx", "tx"}  # accepting, connecting and the app's tasks handed to rx
