@@ -1,6 +1,6 @@
 """The message floor of a tick: a grid's exact message pattern over Zenoh with no computation at all.
 
-Usage: python bench/floor.py [--grid B,D] [--ticks 5000] [--nodes-per-process 1,4]
+Usage: python bench/floor.py [--grid B,D] [--ticks 5000] [--nodes-per-process 1,4] [--pairs 3]
 
 One "plant" process puts an observation for every distributor and waits for every request; each
 distributor answers each observation with a request and a neighbour message and waits for its
@@ -13,7 +13,8 @@ turn. Its
 tick rate is the ceiling any implementation of the design reaches on this machine with
 zenoh-python in that layout; the real run's rate
 is printed beside it, from a `dvf up` of the same length, with each process's CPU per tick (start-up
-taken off) and a node's and the plant's own work: that CPU minus the floor's.
+taken off) and a node's and the plant's own work: that CPU minus the floor's. --pairs N runs the floor
+and the real run N times, alternating, and prints the medians of the pairs' shares and own work.
 """
 
 from __future__ import annotations
@@ -203,6 +204,8 @@ def main() -> None:
     ap.add_argument("--id", help=argparse.SUPPRESS)
     ap.add_argument("--nodes-per-process", default="1", help="distributors per node process, a list to run in turn")
     ap.add_argument("--no-real", action="store_true", help="skip the dvf up run")
+    ap.add_argument("--pairs", type=int, default=1, help="floor and real run this many times, alternating; "
+                    "with 2 or more their medians are printed too (the machine's speed drifts)")
     a = ap.parse_args()
     if a.node:
         node(a.node, a.grid, a.id.split(","), a.ticks)
@@ -210,34 +213,48 @@ def main() -> None:
     for grid in a.grid.split(","):
         grid = str(Path(grid).resolve()) if Path(grid).is_file() else grid  # the real run starts in the project
         for k in (int(x) for x in a.nodes_per_process.split(",")):
-            _compare(grid, a.ticks, k, a.no_real)
+            _compare(grid, a.ticks, k, a.no_real, max(1, a.pairs))
 
 
-def _compare(grid: str, ticks: int, k: int, no_real: bool) -> None:
-    """The floor of one grid and layout, then the real run beside it."""
+def _compare(grid: str, ticks: int, k: int, no_real: bool, pairs: int) -> None:
+    """The floor of one grid and layout, then the real run beside it; `pairs` times, alternating, and their medians."""
     from apps.launcher import grid_groups
     from plant.grid import load_grid
 
-    f = plant(grid, ticks, k)
+    groups = grid_groups(load_grid(grid), k)
     what = f"grid {grid}, {k} per node process,"
-    print(f"{what} message floor (no computation): {f['ticks_per_second']:.0f} ticks/s, tick p50 "
-          f"{f['p50_us']:.0f} us, p99 {f['p99_us']:.0f} us; CPU per tick: plant {f['plant_cpu_us']:.0f} us, "
-          f"node mean {f['node_cpu_us']:.0f} us per distributor (start-up left out)")
-    if no_real:
-        return
-    s = real_run(grid, ticks, k)
+    got = []
+    for _ in range(pairs):
+        f = plant(grid, ticks, k)
+        print(f"{what} message floor (no computation): {f['ticks_per_second']:.0f} ticks/s, tick p50 "
+              f"{f['p50_us']:.0f} us, p99 {f['p99_us']:.0f} us; CPU per tick: plant {f['plant_cpu_us']:.0f} us, "
+              f"node mean {f['node_cpu_us']:.0f} us per distributor (start-up left out)", flush=True)
+        if no_real:
+            continue
+        r = _real_beside(f, real_run(grid, ticks, k), ticks, groups)
+        got.append(r)
+        print(f"{what} dvf up, same length: {r['tps']:.0f} ticks/s, tick p50 {r['p50']:.0f} us, p99 {r['p99']:.0f} us "
+              f"({r['share']:.0%} of the floor, p99/p50 {r['tail']:.1f}); CPU per tick without start-up: plant "
+              f"{r['plant']:.0f} us (own work {r['plant_own']:.0f} us), node mean {r['node']:.0f} us, max "
+              f"{r['node_max']:.0f} us per distributor (own work {r['node_own']:.0f} us)", flush=True)
+    if len(got) > 1:
+        med = {key: float(np.median([r[key] for r in got])) for key in got[0]}
+        lo, hi = min(r["share"] for r in got), max(r["share"] for r in got)
+        print(f"{what} medians of {len(got)} pairs: dvf up at {med['share']:.0%} of the floor ({lo:.0%}-{hi:.0%}), "
+              f"p99/p50 {med['tail']:.1f}; own work per tick: plant {med['plant_own']:.0f} us, node "
+              f"{med['node_own']:.0f} us per distributor")
+
+
+def _real_beside(f: dict, s: dict, ticks: int, groups: list[list[str]]) -> dict:
+    """A real run's rate, tail and CPU per tick (summary.json `s`) beside the floor `f` of the same length."""
     cpu = {w: v / ticks * 1e6 for w, v in s["tick_cpu_seconds"].items()}
     # Each node of a group reports its process's CPU: count each process once, then share it out.
-    groups = grid_groups(load_grid(grid), k)
     node_mean = sum(max(cpu[f"node/{d}"] for d in ds) for ds in groups) / sum(len(ds) for ds in groups)
-    node_max = max(max(cpu[f"node/{d}"] for d in ds) / len(ds) for ds in groups)
-    print(f"{what} dvf up, same length: {s['ticks_per_second']:.0f} ticks/s, tick p50 "
-          f"{s['tick_us']['p50']:.0f} us, p99 {s['tick_us']['p99']:.0f} us "
-          f"({s['ticks_per_second'] / f['ticks_per_second']:.0%} of the floor, p99/p50 "
-          f"{s['tick_us']['p99'] / s['tick_us']['p50']:.1f}); CPU per tick without start-up: plant "
-          f"{cpu['plant/plant']:.0f} us (own work {cpu['plant/plant'] - f['plant_cpu_us']:.0f} us), node mean "
-          f"{node_mean:.0f} us, max {node_max:.0f} us per distributor (own work "
-          f"{node_mean - f['node_cpu_us']:.0f} us)")
+    return {"tps": s["ticks_per_second"], "p50": s["tick_us"]["p50"], "p99": s["tick_us"]["p99"],
+            "share": s["ticks_per_second"] / f["ticks_per_second"], "tail": s["tick_us"]["p99"] / s["tick_us"]["p50"],
+            "plant": cpu["plant/plant"], "plant_own": cpu["plant/plant"] - f["plant_cpu_us"], "node": node_mean,
+            "node_max": max(max(cpu[f"node/{d}"] for d in ds) / len(ds) for ds in groups),
+            "node_own": node_mean - f["node_cpu_us"]}
 
 
 if __name__ == "__main__":
