@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -24,6 +26,11 @@ POLL_S = 0.1  # s between looks at the children
 
 
 TOPOLOGIES = ("auto", "mesh", "router")
+# How the processes of a local run link: unix-domain sockets (each process listens on its own socket
+# file) cost less in the kernel than TCP on loopback; grid B on 2 cores ran about 10 % more ticks/s on
+# less CPU (README "Running distributed"). tcp: every process listens on 127.0.0.1.
+LINKS = ("unix", "tcp")
+DEFAULT_LINKS = "unix" if sys.platform.startswith("linux") else "tcp"
 # auto: a peer mesh up to this many node processes, clients of one router beyond (README "Large grids":
 # an idle mesh's keep-alive traffic grows with the square of its processes, a router's linearly; a
 # mesh of a few node groups is faster than their router, which handles every message twice).
@@ -51,37 +58,69 @@ def grid_groups(g: Grid, per_process: int) -> list[list[str]]:
     return node_groups(list(g.depth_first), per_process)
 
 
-def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str, topology: str = "mesh",
-                  per_process: int = 1) -> list[dict]:
+def socket_dir(out_dir: Path) -> Path:
+    """Where a local run's unix sockets live: short (a socket's path must fit in 108 bytes) and fixed by out_dir.
+
+    Fixed, so that a process restarted from pids.json, or a resumed run, listens where its peers look.
+    """
+    tag = hashlib.sha256(str(out_dir.resolve()).encode()).hexdigest()[:12]
+    return Path(tempfile.gettempdir()) / f"dvf-{tag}"
+
+
+def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str | None = None, topology: str = "mesh",
+                  per_process: int = 1, links: str = DEFAULT_LINKS) -> list[dict]:
     """[{role, id, argv}] of every process of a local run; any can be restarted by hand from argv.
 
     mesh: every process a peer, the orchestrator listening on `endpoint`; router: a `dvf router` on
     `endpoint` first, every process its client. A node process runs `per_process` distributors (0: auto).
+    links "unix": every peer listens on a socket of its own in socket_dir(out_dir), and `endpoint`
+    defaults to one there too; "tcp": each peer listens on a port of its own on 127.0.0.1, and
+    `endpoint` defaults to a free one.
     """
     g = load_grid(grid)
     py = [sys.executable, "-m"]
     rows = []
+    if links == "unix":
+        socks = socket_dir(out_dir)
+        socks.mkdir(mode=0o700, exist_ok=True)
+        hub_name = "router" if topology == "router" else "orchestrator"
+        endpoint = endpoint or f"unixsock-stream/{socks}/{hub_name}.sock"
+
+        def own(name: str) -> list[str]:
+            return ["--listen", f"unixsock-stream/{socks}/{name}.sock"]
+    else:
+        endpoint = endpoint or free_tcp_endpoint()
+
+        def own(name: str) -> list[str]:
+            return ["--listen", "tcp/127.0.0.1:0"]
     if topology == "router":
         rows.append({"role": "router", "id": "router", "argv": [*py, "apps.cli", "router", "--listen", endpoint]})
-        hub = peer = ["--mode", "client", "--connect", endpoint]
+        hub = ["--mode", "client", "--connect", endpoint]
+
+        def peer(name: str) -> list[str]:
+            return hub
     else:
-        hub, peer = ["--listen", endpoint], ["--connect", endpoint, "--listen", "tcp/127.0.0.1:0"]
+        hub = ["--listen", endpoint]
+
+        def peer(name: str) -> list[str]:
+            return ["--connect", endpoint, *own(name)]
     rows += [{"role": "orchestrator", "id": "orchestrator",
               "argv": [*py, "orchestrator", *common, *hub, "--out", str(out_dir)]},
-             {"role": "plant", "id": "plant", "argv": [*py, "plant", *common, *peer]}]
-    rows += [{"role": "node", "id": ds[0] if len(ds) == 1 else f"{ds[0]}-{ds[-1]}",
-              "argv": [*py, "node_agent", "--id", ",".join(ds), *common, *peer]}
-             for ds in grid_groups(g, per_process)]
+             {"role": "plant", "id": "plant", "argv": [*py, "plant", *common, *peer("plant")]}]
+    for ds in grid_groups(g, per_process):
+        ident = ds[0] if len(ds) == 1 else f"{ds[0]}-{ds[-1]}"
+        rows.append({"role": "node", "id": ident, "argv": [*py, "node_agent", "--id", ",".join(ds), *common,
+                                                           *peer(f"node-{ident}")]})
     return rows
 
 
 def up(grid: str, common: list[str], out_dir: Path, endpoint: str | None = None, topology: str = "mesh",
-       per_process: int = 1) -> int:
+       per_process: int = 1, links: str = DEFAULT_LINKS) -> int:
     """Run every process of one run until the orchestrator ends; returns its exit code."""
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in ("events.jsonl", "summary.json"):  # an earlier run's files in the same directory
         (out_dir / stale).unlink(missing_ok=True)
-    rows = process_table(grid, common, out_dir, endpoint or free_tcp_endpoint(), topology, per_process)
+    rows = process_table(grid, common, out_dir, endpoint, topology, per_process, links)
     return _launch(rows, out_dir)
 
 
@@ -285,7 +324,7 @@ def _up_new(args: argparse.Namespace) -> int:
         raise UsageError(f"--nodes-per-process {args.nodes_per_process}: give 0 (auto) or a positive count")
     return up(rc.grid_file, flags.common_argv(args), Path(args.out),
               topology=topology_of(rc.grid_file, args.topology, args.nodes_per_process),
-              per_process=args.nodes_per_process)
+              per_process=args.nodes_per_process, links=args.links)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -297,6 +336,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--topology", default="auto", choices=TOPOLOGIES,
                    help=f"mesh: every process a Zenoh peer; router: a dvf router and its clients; auto: mesh up to "
                         f"{MESH_MAX_NODE_PROCESSES} node processes, router beyond (default auto)")
+    p.add_argument("--links", default=DEFAULT_LINKS, choices=LINKS,
+                   help=f"how the processes link: unix-domain sockets (in {tempfile.gettempdir()}/dvf-HASH) or TCP on "
+                        f"127.0.0.1 (default {DEFAULT_LINKS})")
     p.add_argument("--nodes-per-process", type=int, default=0, metavar="K",
                    help=f"distributors per node process, sharing its session and thread; 0: auto (1 up to "
                         f"{AUTO_SOLO_MAX_DISTRIBUTORS} distributors, {AUTO_NODES_PER_PROCESS} beyond; default 0)")

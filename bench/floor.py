@@ -5,16 +5,16 @@ Usage: python bench/floor.py [--grid B,D] [--ticks 5000] [--nodes-per-process 1,
 One "plant" process puts an observation for every distributor and waits for every request; each
 distributor answers each observation with a request and a neighbour message and waits for its
 neighbours' messages, as `dvf up` does, with the same sessions, publishers and receive path
-(dvf.service), but no decoding, learning or physics. With --nodes-per-process K the distributors
-run K to a process on one session, each with its own subscriptions and token, and the group sends
-its distributors' requests of a tick as one message and gets their observations as one, as node
-groups do (and the real run is `dvf up --nodes-per-process K`); each K in the list is measured in
-turn. Its
-tick rate is the ceiling any implementation of the design reaches on this machine with
-zenoh-python in that layout; the real run's rate
-is printed beside it, from a `dvf up` of the same length, with each process's CPU per tick (start-up
-taken off) and a node's and the plant's own work: that CPU minus the floor's. --pairs N runs the floor
-and the real run N times, alternating, and prints the medians of the pairs' shares and own work.
+(dvf.service), but no decoding, learning or physics. With --nodes-per-process K the distributors run
+K to a process on one session, each with its own subscriptions and token, and the group sends its
+distributors' requests of a tick as one message and gets their observations as one, as node groups
+do (and the real run is `dvf up --nodes-per-process K`); each K in the list is measured in turn. Its
+tick rate is the ceiling any implementation of the design reaches on this machine with zenoh-python
+in that layout; the real run's rate is printed beside it, from a `dvf up` of the same length, with
+each process's CPU per tick (start-up taken off) and a node's and the plant's own work: that CPU
+minus the floor's. --pairs N runs the floor and the real run N times, alternating, and prints the
+medians of the pairs' shares and own work. Both link their processes as `dvf up` does by default
+(unix-domain sockets on Linux; --links tcp for TCP on loopback).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def _tick_of(payload: bytes) -> int:
     return int.from_bytes(payload[:4], "little")
 
 
-def node(endpoint: str, grid: str, names: list[str], ticks: int) -> None:
+def node(endpoint: str, grid: str, names: list[str], ticks: int, listen: str) -> None:
     """Distributors `names` in this process on one session, each as the tick loop of a node moves."""
     from dvf.service import Service
     from dvf.transport import TransportConfig
@@ -46,7 +46,7 @@ def node(endpoint: str, grid: str, names: list[str], ticks: int) -> None:
 
     g = load_grid(grid)
     nbrs = {n: [g.distributors[j] for j in g.neighbours[g.node_index(n)]] for n in names}
-    with Service(TransportConfig(connect=(endpoint,), listen=("tcp/127.0.0.1:0",)), "floor", "node", names[0]) as svc:
+    with Service(TransportConfig(connect=(endpoint,), listen=(listen,)), "floor", "node", names[0]) as svc:
         pubs = {}
         for n in names:  # what each node of a group declares, in its own name
             svc.subscribe(f"floor/obs/{n}", f"obs/{n}")
@@ -133,15 +133,20 @@ def _cpu_s() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
-def plant(grid: str, ticks: int, per_process: int) -> dict:
+def plant(grid: str, ticks: int, per_process: int, links: str) -> dict:
     from apps.launcher import grid_groups
     from dvf.service import Service, wait_until
     from dvf.transport import TransportConfig, free_tcp_endpoint
     from plant.grid import load_grid
 
     g = load_grid(grid)
-    ep = free_tcp_endpoint()
-    with Service(TransportConfig(listen=(ep,)), "floor", "plant", "plant") as svc:
+    socks = tempfile.TemporaryDirectory(prefix="dvf-floor-")  # the same links as dvf up's (apps.launcher)
+
+    def own(name: str) -> str:
+        return f"unixsock-stream/{socks.name}/{name}.sock" if links == "unix" else "tcp/127.0.0.1:0"
+
+    ep = own("plant") if links == "unix" else free_tcp_endpoint()
+    with socks, Service(TransportConfig(listen=(ep,)), "floor", "plant", "plant") as svc:
         svc.subscribe("floor/req/*", "req")
         svc.watch_liveliness(svc.keys.alive_all)
         groups = grid_groups(g, per_process)
@@ -149,7 +154,8 @@ def plant(grid: str, ticks: int, per_process: int) -> dict:
         pubs = [svc.publisher(f"floor/obs/{ds[0]}-{ds[-1]}" if len(ds) > 1 else f"floor/obs/{ds[0]}") for ds in groups]
         svc.announce()
         kids = [subprocess.Popen([sys.executable, __file__, "--node", ep, "--grid", grid, "--id", ",".join(ds),
-                                  "--ticks", str(ticks)], stdout=subprocess.PIPE, text=True) for ds in groups]
+                                  "--ticks", str(ticks), "--listen", own(f"node-{ds[0]}")], stdout=subprocess.PIPE,
+                                 text=True) for ds in groups]
         alive: set[str] = set()
 
         def all_live() -> bool:
@@ -185,11 +191,12 @@ def plant(grid: str, ticks: int, per_process: int) -> dict:
             "p99_us": float(np.percentile(dt, 99)), "plant_cpu_us": plant_cpu, "node_cpu_us": node_cpu}
 
 
-def real_run(grid: str, ticks: int, per_process: int) -> dict:
+def real_run(grid: str, ticks: int, per_process: int, links: str) -> dict:
     with tempfile.TemporaryDirectory() as d:
         learn = ticks * 3 // 4
         p = subprocess.run([sys.executable, "-m", "apps.cli", "up", "--grid", grid, "--learn-steps", str(learn),
-                            "--eval-steps", str(ticks - learn), "--nodes-per-process", str(per_process), "--out", d],
+                            "--eval-steps", str(ticks - learn), "--nodes-per-process", str(per_process),
+                            "--links", links, "--out", d],
                            cwd=ROOT, capture_output=True, text=True)
         if p.returncode != 0:
             raise SystemExit(f"dvf up failed: {p.stderr[-500:]}")
@@ -201,37 +208,42 @@ def main() -> None:
     ap.add_argument("--grid", default="B,D", help="grids, comma-separated")
     ap.add_argument("--ticks", type=int, default=5000)
     ap.add_argument("--node", help=argparse.SUPPRESS)
+    ap.add_argument("--listen", help=argparse.SUPPRESS)
     ap.add_argument("--id", help=argparse.SUPPRESS)
     ap.add_argument("--nodes-per-process", default="1", help="distributors per node process, a list to run in turn")
     ap.add_argument("--no-real", action="store_true", help="skip the dvf up run")
     ap.add_argument("--pairs", type=int, default=1, help="floor and real run this many times, alternating; "
                     "with 2 or more their medians are printed too (the machine's speed drifts)")
+    ap.add_argument("--links", default=None, choices=("unix", "tcp"),
+                    help="how the processes link, in the floor and in dvf up (default: dvf up's)")
     a = ap.parse_args()
+    from apps.launcher import DEFAULT_LINKS
+
     if a.node:
-        node(a.node, a.grid, a.id.split(","), a.ticks)
+        node(a.node, a.grid, a.id.split(","), a.ticks, a.listen)
         return
     for grid in a.grid.split(","):
         grid = str(Path(grid).resolve()) if Path(grid).is_file() else grid  # the real run starts in the project
         for k in (int(x) for x in a.nodes_per_process.split(",")):
-            _compare(grid, a.ticks, k, a.no_real, max(1, a.pairs))
+            _compare(grid, a.ticks, k, a.no_real, max(1, a.pairs), a.links or DEFAULT_LINKS)
 
 
-def _compare(grid: str, ticks: int, k: int, no_real: bool, pairs: int) -> None:
+def _compare(grid: str, ticks: int, k: int, no_real: bool, pairs: int, links: str) -> None:
     """The floor of one grid and layout, then the real run beside it; `pairs` times, alternating, and their medians."""
     from apps.launcher import grid_groups
     from plant.grid import load_grid
 
     groups = grid_groups(load_grid(grid), k)
-    what = f"grid {grid}, {k} per node process,"
+    what = f"grid {grid}, {k} per node process, {links} links,"
     got = []
     for _ in range(pairs):
-        f = plant(grid, ticks, k)
+        f = plant(grid, ticks, k, links)
         print(f"{what} message floor (no computation): {f['ticks_per_second']:.0f} ticks/s, tick p50 "
               f"{f['p50_us']:.0f} us, p99 {f['p99_us']:.0f} us; CPU per tick: plant {f['plant_cpu_us']:.0f} us, "
               f"node mean {f['node_cpu_us']:.0f} us per distributor (start-up left out)", flush=True)
         if no_real:
             continue
-        r = _real_beside(f, real_run(grid, ticks, k), ticks, groups)
+        r = _real_beside(f, real_run(grid, ticks, k, links), ticks, groups)
         got.append(r)
         print(f"{what} dvf up, same length: {r['tps']:.0f} ticks/s, tick p50 {r['p50']:.0f} us, p99 {r['p99']:.0f} us "
               f"({r['share']:.0%} of the floor, p99/p50 {r['tail']:.1f}); CPU per tick without start-up: plant "

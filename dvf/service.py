@@ -64,7 +64,7 @@ SHARED = -1  # an item's owner when it is a sample of a group's shared subscript
 # A thread that Python did not start (zenoh's, through PyO3) gets a new Python thread state each time it
 # takes the GIL and loses it again on release: for every sample, a 16 KiB frame stack mapped and
 # unmapped, and each unmap a TLB shootdown on the other cores. Kept for the thread's life instead (one
-# PyGILState_Ensure never released), grid B on 2 cores ran 24 % more ticks/s on 22 % less CPU (README
+# PyGILState_Ensure never released), grid B on 2 cores ran at 1.22x the ticks/s on 0.77 of the CPU (README
 # "Running distributed"). A threading.local lives as long as the thread state, so it tells which have.
 _KEPT = threading.local()
 

@@ -74,6 +74,11 @@ def open_session(tc: TransportConfig) -> zenoh.Session:
         raise
     except Exception as e:  # noqa: BLE001 - zenoh raises ZError
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        held = [ep for ep in tc.listen if ep.startswith("unixsock-stream/") and "Unable to acquire lock" in msg
+                and ep.removeprefix("unixsock-stream/") in msg]
+        if held:  # zenoh locks a socket file for as long as its listener lives (a stale one is taken over)
+            raise TransportError(f"another process listens on {held[0]}: this process runs already (stop it "
+                                 f"first), or give this one another --listen") from None
         raise TransportError(f"cannot open a zenoh session ({msg}); check --listen/--connect "
                              f"({', '.join(tc.listen + tc.connect) or 'none'}): a port in use or a "
                              f"router that is not running") from None

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from apps import launcher
 from dvf.config import ExperimentConfig, RunConfig
 from dvf.results import cost_sha256
 from dvf.service import Service
@@ -29,6 +30,7 @@ from tests.helpers import (
     alive,
     engine_run,
     engine_sha256,
+    flag_value,
     last_tick,
     read_events,
     read_pids,
@@ -129,6 +131,36 @@ def test_dvf_up_equals_the_engine_for_every_algorithm(tmp_path, grid):
         pids = read_pids(out)
         assert {r["role"] for r in pids} == {"orchestrator", "plant", "node"}
         assert all(r["argv"] and r["pid"] > 0 for r in pids)
+
+
+def test_a_local_run_links_over_unix_sockets_of_its_own_or_tcp_ports(tmp_path):
+    common = ["--grid", "B"]
+    socks = launcher.socket_dir(tmp_path / "out")
+    for topology in ("mesh", "router"):
+        rows = launcher.process_table("B", common, tmp_path / "out", topology=topology, links="unix")
+        listens = [flag_value(r["argv"], "--listen") for r in rows if "--listen" in r["argv"]]
+        assert len(listens) == (1 if topology == "router" else len(rows))  # a router's clients listen nowhere
+        assert len(set(listens)) == len(listens)
+        for ep in listens:
+            path = Path(ep.removeprefix("unixsock-stream/"))
+            assert ep.startswith("unixsock-stream/") and path.parent == socks and len(str(path)) < 108, ep
+        hub = next(r for r in rows if r["role"] == topology.replace("mesh", "orchestrator"))
+        assert all(flag_value(r["argv"], "--connect") == flag_value(hub["argv"], "--listen")
+                   for r in rows if r is not hub)
+    assert launcher.socket_dir(tmp_path / "out") == socks != launcher.socket_dir(tmp_path / "other")
+    rows = launcher.process_table("B", common, tmp_path / "out", links="tcp")
+    assert all(flag_value(r["argv"], f).startswith("tcp/127.0.0.1:") for r in rows for f in ("--listen", "--connect")
+               if f in r["argv"])
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("how", [("--links", "tcp"), ("--links", "unix", "--topology", "router")])
+def test_dvf_up_equals_the_engine_over_either_links(tmp_path, how):
+    p = dvf_up(tmp_path, "--grid", "B", "--learn-steps", "1500", "--eval-steps", "500", *how)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert read_summary(tmp_path)["runs"][0]["cost_series_sha256"] == engine_sha256("B", "dvf", steps_cfg(1500, 500))
+    argv = " ".join(a for r in read_pids(tmp_path) for a in r["argv"])
+    assert ("unixsock-stream/" in argv) == ("unix" in how) and ("tcp/" in argv) == ("tcp" in how)
 
 
 @pytest.mark.timeout(120)

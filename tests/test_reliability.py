@@ -452,11 +452,16 @@ def test_a_role_process_ends_even_with_a_non_daemon_thread_left(tmp_path):
 
 @pytest.mark.distributed
 @pytest.mark.timeout(240)
-def test_a_second_instance_of_a_running_node_is_refused_and_the_run_is_unharmed(tmp_path):
-    """Finding 6 on a whole grid: a second D0 started beside the running one refuses in one line; nothing mixes."""
+@pytest.mark.parametrize("links", ["tcp", "unix"])
+def test_a_second_instance_of_a_running_node_is_refused_and_the_run_is_unharmed(tmp_path, links):
+    """Finding 6 on a whole grid: a second D0 started beside the running one refuses in one line; nothing mixes.
+
+    Over TCP the twin joins and sees its older self's token; over unix sockets it cannot even listen
+    on the socket its older self holds.
+    """
     # Long enough that the run outlasts the twin's start and its DUPLICATE_GRACE_S (else the real D0 ends first).
     learn, evals = 8000, 500  # the twin is gone near tick 2000 here
-    up = start_up(tmp_path, "--grid", "B", "--learn-steps", str(learn), "--eval-steps", str(evals))
+    up = start_up(tmp_path, "--grid", "B", "--learn-steps", str(learn), "--eval-steps", str(evals), "--links", links)
     try:
         assert started(tmp_path, tick=200)
         twin = subprocess.run(pid_of(tmp_path, "D0")["argv"], cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -464,11 +469,15 @@ def test_a_second_instance_of_a_running_node_is_refused_and_the_run_is_unharmed(
     finally:
         stop_group(up)
     assert twin.returncode == 2, twin.stderr
-    assert "dvf node: error: node D0 already runs in run B-dvf-s0-t0" in twin.stderr
+    if links == "tcp":
+        assert "dvf node: error: node D0 already runs in run B-dvf-s0-t0" in twin.stderr
+        assert any(e["event"] == "duplicate" and e["who"] == "node/D0" for e in read_events(tmp_path))
+    else:
+        sock = flag_value(pid_of(tmp_path, "D0")["argv"], "--listen")
+        assert f"dvf node: error: another process listens on {sock}: this process runs already" in twin.stderr
     assert len(twin.stderr.strip().splitlines()) == 1
     summary = read_summary(tmp_path)
     assert summary["runs"][0]["cost_series_sha256"] == engine_sha256("B", "dvf", steps_cfg(learn, evals))
-    assert any(e["event"] == "duplicate" and e["who"] == "node/D0" for e in read_events(tmp_path))
 
 
 # ---- 7, 8: dvf up checkpoints by default, shows a failed child's error and never ends in a traceback --------
