@@ -31,6 +31,9 @@ TOPOLOGIES = ("auto", "mesh", "router")
 # less CPU (README "Running distributed"). tcp: every process listens on 127.0.0.1.
 LINKS = ("unix", "tcp")
 DEFAULT_LINKS = "unix" if sys.platform.startswith("linux") else "tcp"
+# chars of $TMPDIR beyond which the sockets go in /tmp: a socket's path must fit in 108 bytes, with
+# "/dvf-" + 12 hex digits + "/node-D0-D15.sock" and the like after it
+SOCKET_DIR_MAX_CHARS = 64
 # auto: a peer mesh up to this many node processes, clients of one router beyond (README "Large grids":
 # an idle mesh's keep-alive traffic grows with the square of its processes, a router's linearly; a
 # mesh of a few node groups is faster than their router, which handles every message twice).
@@ -64,7 +67,8 @@ def socket_dir(out_dir: Path) -> Path:
     Fixed, so that a process restarted from pids.json, or a resumed run, listens where its peers look.
     """
     tag = hashlib.sha256(str(out_dir.resolve()).encode()).hexdigest()[:12]
-    return Path(tempfile.gettempdir()) / f"dvf-{tag}"
+    tmp = Path(tempfile.gettempdir())
+    return (tmp if len(str(tmp)) <= SOCKET_DIR_MAX_CHARS else Path("/tmp")) / f"dvf-{tag}"
 
 
 def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str | None = None, topology: str = "mesh",

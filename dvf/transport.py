@@ -68,6 +68,9 @@ def open_session(tc: TransportConfig) -> zenoh.Session:
     """Open a session; with connect endpoints, wait until one answers or raise TransportError."""
     if tc.zenoh_runtime:  # read by zenoh when it first starts a runtime, so before the first session
         os.environ.setdefault("ZENOH_RUNTIME", tc.zenoh_runtime)
+    for ep in tc.listen:  # a socket's directory may be gone since pids.json was written (a reboot cleans /tmp)
+        if ep.startswith("unixsock-stream/"):
+            Path(ep.removeprefix("unixsock-stream/")).parent.mkdir(mode=0o700, parents=True, exist_ok=True)
     try:
         session = zenoh.open(zenoh_config(tc))
     except TransportError:

@@ -133,7 +133,7 @@ def test_dvf_up_equals_the_engine_for_every_algorithm(tmp_path, grid):
         assert all(r["argv"] and r["pid"] > 0 for r in pids)
 
 
-def test_a_local_run_links_over_unix_sockets_of_its_own_or_tcp_ports(tmp_path):
+def test_a_local_run_links_over_unix_sockets_of_its_own_or_tcp_ports(tmp_path, monkeypatch):
     common = ["--grid", "B"]
     socks = launcher.socket_dir(tmp_path / "out")
     for topology in ("mesh", "router"):
@@ -148,9 +148,23 @@ def test_a_local_run_links_over_unix_sockets_of_its_own_or_tcp_ports(tmp_path):
         assert all(flag_value(r["argv"], "--connect") == flag_value(hub["argv"], "--listen")
                    for r in rows if r is not hub)
     assert launcher.socket_dir(tmp_path / "out") == socks != launcher.socket_dir(tmp_path / "other")
+    monkeypatch.setattr("tempfile.tempdir", "/tmp/" + "x" * launcher.SOCKET_DIR_MAX_CHARS)  # a long $TMPDIR
+    assert launcher.socket_dir(tmp_path / "out") == Path("/tmp") / socks.name
     rows = launcher.process_table("B", common, tmp_path / "out", links="tcp")
     assert all(flag_value(r["argv"], f).startswith("tcp/127.0.0.1:") for r in rows for f in ("--listen", "--connect")
                if f in r["argv"])
+
+
+def test_a_session_listening_on_a_unix_socket_makes_its_directory_if_it_is_gone(tmp_path):
+    """A process restarted from pids.json after /tmp was cleaned (a reboot) still listens where its peers look."""
+    from dvf.transport import open_session
+
+    sock = tmp_path / "gone" / "dvf-0123" / "node-D0.sock"
+    session = open_session(TransportConfig(listen=(f"unixsock-stream/{sock}",)))
+    try:
+        assert sock.exists() and sock.parent.stat().st_mode & 0o777 == 0o700
+    finally:
+        session.close()
 
 
 @pytest.mark.timeout(300)
