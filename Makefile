@@ -19,7 +19,7 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
-# The tests that start no Zenoh session and no grid of processes (under 2 min): for the edit-test loop.
+# The tests that start no Zenoh session and no grid of processes (about 2 min): for the edit-test loop.
 test-fast: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q -m "not distributed and not slow"
