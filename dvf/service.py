@@ -79,17 +79,23 @@ def _keep_thread_state() -> None:
 
 
 @defers_signals
-def _on_sample(q: queue.SimpleQueue[Item], tag: str, owner: int, s: zenoh.Sample) -> None:
-    """A subscription's zenoh callback: enqueue the sample's bytes (no decoding or numpy in zenoh's threads)."""
+def _on_sample(q: queue.SimpleQueue[Item], then: Callable[[], None] | None, tag: str, owner: int,
+               s: zenoh.Sample) -> None:
+    """A subscription's zenoh callback: enqueue the sample's bytes, then call then() (Service._arrived)."""
     _keep_thread_state()
     q.put(Item(tag, str(s.key_expr), s.payload.to_bytes(), False, owner))
+    if then is not None:
+        then()
 
 
 @defers_signals
-def _on_token(q: queue.SimpleQueue[Item], tag: str, owner: int, s: zenoh.Sample) -> None:
-    """A liveliness subscription's zenoh callback: enqueue a join, or a leave as a delete."""
+def _on_token(q: queue.SimpleQueue[Item], then: Callable[[], None] | None, tag: str, owner: int,
+              s: zenoh.Sample) -> None:
+    """A liveliness subscription's zenoh callback: enqueue a join, or a leave as a delete; then then()."""
     _keep_thread_state()
     q.put(Item(tag, str(s.key_expr), b"", s.kind == zenoh.SampleKind.DELETE, owner))
+    if then is not None:
+        then()
 
 
 class Hub:
@@ -120,7 +126,7 @@ class Hub:
 
     def _declare(self, key: str) -> None:
         """The one subscriber of a key: its samples enqueued under the key as tag, for Group._fan_out."""
-        cb = functools.partial(_on_sample, self.inbox, key, SHARED)
+        cb = functools.partial(_on_sample, self.inbox, None, key, SHARED)
         self._entities.append(self.session.declare_subscriber(
             key, zenoh.handlers.Callback(cb, indirect=False), allowed_origin=zenoh.Locality.REMOTE))
 
@@ -180,6 +186,7 @@ class Service:
         self.members = Membership(self.keys)
         self._routes: dict[str, tuple[type[wire.Msg], str | None, Handler]] = {}
         self._on_member: Callable[[Change], None] | None = None
+        self._inline: Inline | None = None  # steps that the thread an item arrives on resumes (drive)
 
     def __enter__(self) -> Service:
         self.session = self._shared if self._shared is not None else open_session(self.tc)
@@ -208,14 +215,14 @@ class Service:
         if self.hub is not None:
             self.hub.subscribe(key, tag, self.owner)
             return
-        cb = functools.partial(_on_sample, self._q, tag, self.owner)
+        cb = functools.partial(_on_sample, self._q, self._arrived, tag, self.owner)
         # indirect=False: run on zenoh's own thread (no extra Python thread and wake-up per sample);
         # safe because the callback only enqueues.
         self._entities.append(self.session.declare_subscriber(key, zenoh.handlers.Callback(cb, indirect=False)))
 
     def watch_liveliness(self, key: str, tag: str = "alive") -> None:
         """Deliver liveliness joins (and leaves, as deletes) under `key`, present ones first."""
-        cb = functools.partial(_on_token, self._q, tag, self.owner)
+        cb = functools.partial(_on_token, self._q, self._poke, tag, self.owner)
         self._entities.append(self.session.liveliness().declare_subscriber(
             key, zenoh.handlers.Callback(cb, indirect=False), history=True))
 
@@ -223,6 +230,23 @@ class Service:
         """Touch the health file when due (a router is healthy while up; anyone else needs a link)."""
         if self.heartbeat.due():
             self.heartbeat.beat(self.tc.mode == "router" or has_links(self.session))
+
+    def _arrived(self) -> None:
+        """After zenoh's thread has enqueued a sample: with steps driven inline, handle it there and then."""
+        inline = self._inline
+        if inline is not None:
+            inline.drain()
+
+    def _poke(self) -> None:
+        """After zenoh's thread has enqueued a liveliness change: with steps driven inline, wake the main thread.
+
+        Not handled in zenoh's callback for the token: a reaction there (a put to the peer that just
+        joined) could come before zenoh has handled the rest of what that link brought, the peer's
+        subscriptions among them. The main thread handles it a thread hop later, as without inline.
+        """
+        inline = self._inline
+        if inline is not None:
+            inline.woken.set()
 
     def get(self, timeout: float) -> Item | None:
         """Next inbox item, or None after `timeout` seconds."""
@@ -355,6 +379,7 @@ class Role:
     """
 
     ROLE: ClassVar[str] = ""
+    INLINE: ClassVar[bool] = False  # whether run() drives the steps inline (in zenoh's thread); see drive
 
     def __init__(self, svc: Service, rc: RunConfig, ident: str, checkpoint_name: str) -> None:
         self.svc, self.rc, self.keys, self.ident = svc, rc, svc.keys, ident
@@ -385,8 +410,13 @@ class Role:
                 "rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
 
     def run(self) -> int:
-        """start(), ticks(), stop() in this thread; returns stop()'s exit code (0 if the run never got going)."""
-        return drive(self.steps(), self.svc)
+        """start(), ticks(), stop(); returns stop()'s exit code (0 if the run never got going).
+
+        Inline (see drive) for a role that asks for it, except under $DVF_PROFILE, whose profiler sees
+        the main thread only.
+        """
+        inline = self.INLINE and not os.environ.get("DVF_PROFILE") and os.environ.get("DVF_INLINE", "1") == "1"
+        return drive(self.steps(), self.svc, inline=inline)
 
     def steps(self) -> Steps:
         """run() as steps, which serve_group interleaves with other roles' (start and ticks may be steps too)."""
@@ -580,12 +610,16 @@ def as_steps(result: Any) -> Steps:
     return result
 
 
-def drive(steps: Steps, svc: Service) -> Any:
-    """Run steps in this thread: each yield handles one inbox item (or waits that long) before resuming.
+def drive(steps: Steps, svc: Service, inline: bool = False) -> Any:
+    """Run steps: each yield handles one inbox item (or waits that long) before resuming.
 
     An error raised by a handler (a Hold, or Stop from a signal) goes into the steps where they wait,
-    as if raised there, so their `finally` and `except` see it.
+    as if raised there, so their `finally` and `except` see it. `inline`: handle each item and resume
+    the steps in the thread the item arrives on (zenoh's), this thread resuming them only when a wait
+    runs out or a signal comes (Inline); otherwise all in this thread.
     """
+    if inline:
+        return Inline(steps, svc).run()
     try:
         timeout = next(steps)
         while True:
@@ -597,6 +631,87 @@ def drive(steps: Steps, svc: Service) -> Any:
                 timeout = steps.send(None)
     except StopIteration as e:
         return e.value
+
+
+class Inline:
+    """Steps resumed by zenoh's receiving thread as each item arrives, by the main thread when a wait runs out.
+
+    A message then costs no wake-up of the main thread nor a hand-over of the GIL: the thread that
+    received it handles it. One lock keeps the steps to one thread at a time; an item that arrives
+    while another thread holds it is queued and handled by that thread before it lets go.
+    """
+
+    def __init__(self, steps: Steps, svc: Service) -> None:
+        self.steps, self.svc = steps, svc
+        self.lock = threading.Lock()
+        self.woken = threading.Event()  # the steps ended, or want resuming sooner than the main thread knew
+        self.due = 0.0  # monotonic time at which the steps' current wait runs out
+        self.ended = False
+        self.result: Any = None
+        self.error: BaseException | None = None
+
+    def run(self) -> Any:
+        """The steps to their end (their result, or what they raised); the main thread's part."""
+        with self.lock:
+            self._resume(None)
+        self.svc._inline = self
+        try:
+            while not self.ended:
+                try:
+                    self.drain()  # what came before, or while this thread held the lock
+                    self.svc.beat()
+                    self.woken.wait(min(max(0.0, self.due - time.monotonic()), 0.5))
+                    self.woken.clear()
+                    with self.lock:
+                        if not self.ended and time.monotonic() >= self.due:
+                            self._resume(None)
+                except BaseException as e:  # noqa: BLE001 - Stop from a signal: into the steps, as drive does
+                    with self.lock:
+                        if self.ended:
+                            raise
+                        self._resume(e)
+        finally:
+            self.svc._inline = None
+        if self.error is not None:
+            raise self.error
+        return self.result
+
+    def drain(self) -> None:
+        """Handle every queued item, each resuming the steps; left to another thread that holds the lock."""
+        q = self.svc._q
+        while not self.ended and not q.empty():
+            if not self.lock.acquire(blocking=False):
+                return  # that thread looks at the queue again after it lets go
+            try:
+                while not self.ended:
+                    try:
+                        item = q.get_nowait()
+                    except queue.Empty:
+                        break
+                    try:
+                        self.svc.dispatch(item)
+                    except BaseException as e:  # noqa: BLE001 - handed to the steps, as drive does
+                        self._resume(e)
+                    else:
+                        self._resume(None)
+            finally:
+                self.lock.release()
+
+    def _resume(self, error: BaseException | None) -> None:
+        """Resume the steps (throwing `error` into them); note their next wait, or their end. Lock held."""
+        try:
+            timeout = self.steps.send(None) if error is None else self.steps.throw(error)
+        except StopIteration as e:
+            self.result, self.ended = e.value, True
+        except BaseException as e:  # noqa: BLE001 - raised in the main thread by run()
+            self.error, self.ended = e, True
+        else:
+            due = time.monotonic() + timeout
+            if due < self.due:
+                self.woken.set()
+            self.due = due
+            return
+        self.woken.set()
 
 
 def serve_group(make: Callable[[Service, str], Role], tc: TransportConfig, rc: RunConfig, role: str,

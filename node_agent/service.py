@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
@@ -14,7 +15,7 @@ from dvf.config import RunConfig
 from dvf.membership import Change
 from dvf.service import HELLO_EVERY_S, Role, RunError, Service, Steps, serve, serve_group
 from dvf.ticks import Timeline, act_and_value
-from dvf.transport import TransportConfig
+from dvf.transport import ONE_THREAD, ONE_WORKER, TransportConfig
 from node_agent import qlearning as ql
 from node_agent.agent import TabularAgents, scalar_face, tables_sha256
 from node_agent.weights import SPARSE_WEIGHTS_MIN_DIST, needs_neighbours, weight_rows
@@ -35,6 +36,7 @@ class Node(Role):
     """
 
     ROLE = "node"
+    INLINE = True  # a lone node handles each message in the thread it arrives on (dvf.service.Inline)
 
     def __init__(self, svc: Service, rc: RunConfig, name: str, batch: GroupBatch | None = None) -> None:
         super().__init__(svc, rc, name, f"node-{name}")
@@ -524,6 +526,8 @@ def main(tc: TransportConfig, rc: RunConfig, names: list[str]) -> int:
     "Large grids").
     """
     if len(names) == 1:
+        if tc.zenoh_runtime == ONE_WORKER:  # a lone node runs inline: it sends from the receiving thread too
+            tc = dataclasses.replace(tc, zenoh_runtime=ONE_THREAD)
         return serve(lambda svc: Node(svc, rc, names[0]), tc, rc, "node", names[0], f"node-{names[0]}")
     group = f"{names[0]}-{names[-1]}"
     batch = GroupBatch(group, len(names))

@@ -18,7 +18,7 @@ from apps import launcher
 from dvf.config import ExperimentConfig, RunConfig
 from dvf.results import cost_sha256
 from dvf.service import Service
-from dvf.transport import TransportConfig, free_tcp_endpoint
+from dvf.transport import ONE_THREAD, TransportConfig, free_tcp_endpoint
 from engine.local import LocalEngine
 from node_agent.service import Node
 from orchestrator.service import Orchestrator
@@ -242,6 +242,60 @@ def session_threads(env_runtime: str | None, **tc) -> set[str]:
     return {n.rsplit("-", 1)[0] for n in names if "-" in n}
 
 
+def test_inline_steps_take_each_message_in_zenohs_thread_and_timeouts_and_joins_in_their_own():
+    """drive(inline=True), as a lone node runs: a sample resumes the steps in the thread it arrives on.
+
+    A wait that runs out resumes them in the driving thread. A peer's liveliness change is never
+    handled inside zenoh's callback for it (a reaction there could come before that link's
+    subscriptions are known): the driving thread takes it, or the next sample's thread does.
+    """
+    from dvf import wire
+    from dvf.service import drive
+
+    ep, main = free_tcp_endpoint(), threading.current_thread()
+    handled, joins, timeouts = [], [], []
+    with Service(TransportConfig(listen=(ep,)), "inl", "node", "D0") as a, \
+            Service(TransportConfig(connect=(ep,)), "inl", "orchestrator", "orchestrator") as b:
+        a.route(a.keys.ctl, wire.Control, "orchestrator", lambda m, key: handled.append(threading.current_thread()))
+        def in_token_callback() -> bool:
+            f = sys._getframe()
+            while f is not None and f.f_code.co_name != "_on_token":
+                f = f.f_back
+            return f is not None
+
+        a.watch_members(lambda c: joins.append((c.role, in_token_callback())))
+
+        def steps():
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 0.1:  # no message yet: only the waits' ends resume it
+                timeouts.append(threading.current_thread())
+                yield 0.01
+            go.set()
+            while len(handled) < 5 or not joins:
+                yield 0.5
+            return "done"
+
+        stop, go = threading.Event(), threading.Event()
+
+        def send():  # until the steps have had five (the first may come before a's subscription is known)
+            go.wait(10)
+            b.announce()  # a join that comes while the steps run inline
+            while not stop.is_set():
+                b.put(b.keys.ctl, wire.Control("inl", 0, "orchestrator", cmd="grant", until=1, expected=()))
+                time.sleep(0.01)
+
+        sender = threading.Thread(target=send, daemon=True)
+        sender.start()
+        try:
+            assert drive(steps(), a, inline=True) == "done"
+        finally:
+            stop.set()
+            sender.join(5)
+    assert len(timeouts) >= 5 and all(t is main for t in timeouts)
+    assert len(handled) >= 5 and all(t is not main for t in handled)  # zenoh's receiving thread
+    assert ("orchestrator", False) in joins and not any(inside for _, inside in joins)  # never in the token's callback
+
+
 # A callback of our own beside a service's subscription: both run on zenoh's one receiving thread.
 STATE_OF_A_CALLBACK_THREAD = """
 import json, threading, time
@@ -281,5 +335,6 @@ def test_a_zenoh_thread_keeps_its_python_thread_state_from_one_sample_to_the_nex
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="thread names from /proc")
 def test_a_process_runs_zenoh_on_one_worker_and_a_sender_unless_told_otherwise():
     assert session_threads(None) == {"rx", "tx"}  # accepting, connecting and the app's tasks handed to rx
+    assert session_threads(None, zenoh_runtime=ONE_THREAD) == {"rx"}  # a lone node's: sending there too
     assert {"acc", "net", "app"} <= session_threads(None, zenoh_runtime=None)  # zenoh's own default
     assert {"acc", "net", "app"} <= session_threads("(rx: (worker_threads: 2))")  # the user's setting decides
