@@ -160,11 +160,11 @@ class Hub:
 
 
 class Service:
-    """A process's Zenoh edge: subscriptions feed one queue read by the main thread only.
+    """A process's Zenoh edge: subscriptions feed one queue, read by the main thread (or, inline, by both).
 
-    Callbacks only enqueue bytes (no decoding or numpy in zenoh's threads). Use as a context
-    manager: leaving it undeclares everything and closes the session, which a zenoh process
-    needs in order to exit at all.
+    Callbacks enqueue bytes; only with steps driven inline (a lone node, Inline) does zenoh's thread
+    also decode and handle them. Use as a context manager: leaving it undeclares everything and
+    closes the session, which a zenoh process needs in order to exit at all.
     """
 
     def __init__(self, tc: TransportConfig, run: str, role: str, ident: str, session: zenoh.Session | None = None,
@@ -216,8 +216,8 @@ class Service:
             self.hub.subscribe(key, tag, self.owner)
             return
         cb = functools.partial(_on_sample, self._q, self._arrived, tag, self.owner)
-        # indirect=False: run on zenoh's own thread (no extra Python thread and wake-up per sample);
-        # safe because the callback only enqueues.
+        # indirect=False: run on zenoh's own thread (no extra Python thread and wake-up per sample). The
+        # callback enqueues; with steps driven inline it then handles the item there too (Inline).
         self._entities.append(self.session.declare_subscriber(key, zenoh.handlers.Callback(cb, indirect=False)))
 
     def watch_liveliness(self, key: str, tag: str = "alive") -> None:
