@@ -17,7 +17,7 @@ from pathlib import Path
 from apps import flags
 from dvf.errors import RunError, UsageError
 from dvf.signals import Stop, install_signal_handlers
-from dvf.transport import free_tcp_endpoint
+from dvf.transport import free_tcp_endpoint, unix_endpoint
 from plant.grid import Grid, load_grid
 
 STOP_GRACE_S = 10.0  # s the processes get to end by themselves (saving their checkpoints) before SIGKILL
@@ -84,30 +84,22 @@ def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str | N
     g = load_grid(grid)
     py = [sys.executable, "-m"]
     rows = []
-    if links == "unix":
-        socks = socket_dir(out_dir)
+    socks = socket_dir(out_dir) if links == "unix" else None
+    if socks is not None:
         socks.mkdir(mode=0o700, exist_ok=True)
-        hub_name = "router" if topology == "router" else "orchestrator"
-        endpoint = endpoint or f"unixsock-stream/{socks}/{hub_name}.sock"
-
-        def own(name: str) -> list[str]:
-            return ["--listen", f"unixsock-stream/{socks}/{name}.sock"]
-    else:
-        endpoint = endpoint or free_tcp_endpoint()
-
-        def own(name: str) -> list[str]:
-            return ["--listen", "tcp/127.0.0.1:0"]
+        endpoint = endpoint or unix_endpoint(socks / f"{'router' if topology == 'router' else 'orchestrator'}.sock")
+    endpoint = endpoint or free_tcp_endpoint()
     if topology == "router":
         rows.append({"role": "router", "id": "router", "argv": [*py, "apps.cli", "router", "--listen", endpoint]})
-        hub = ["--mode", "client", "--connect", endpoint]
+    hub = ["--mode", "client", "--connect", endpoint] if topology == "router" else ["--listen", endpoint]
 
-        def peer(name: str) -> list[str]:
+    def peer(name: str) -> list[str]:
+        """A process's link flags: a router's client, or a peer of the hub listening on its own socket or port."""
+        if topology == "router":
             return hub
-    else:
-        hub = ["--listen", endpoint]
+        return ["--connect", endpoint, "--listen", "tcp/127.0.0.1:0" if socks is None else
+                unix_endpoint(socks / f"{name}.sock")]
 
-        def peer(name: str) -> list[str]:
-            return ["--connect", endpoint, *own(name)]
     rows += [{"role": "orchestrator", "id": "orchestrator",
               "argv": [*py, "orchestrator", *common, *hub, "--out", str(out_dir)]},
              {"role": "plant", "id": "plant", "argv": [*py, "plant", *common, *peer("plant")]}]

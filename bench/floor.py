@@ -136,14 +136,14 @@ def _cpu_s() -> float:
 def plant(grid: str, ticks: int, per_process: int, links: str) -> dict:
     from apps.launcher import grid_groups
     from dvf.service import Service, wait_until
-    from dvf.transport import TransportConfig, free_tcp_endpoint
+    from dvf.transport import TransportConfig, free_tcp_endpoint, unix_endpoint
     from plant.grid import load_grid
 
     g = load_grid(grid)
     socks = tempfile.TemporaryDirectory(prefix="dvf-floor-")  # the same links as dvf up's (apps.launcher)
 
     def own(name: str) -> str:
-        return f"unixsock-stream/{socks.name}/{name}.sock" if links == "unix" else "tcp/127.0.0.1:0"
+        return unix_endpoint(f"{socks.name}/{name}.sock") if links == "unix" else "tcp/127.0.0.1:0"
 
     ep = own("plant") if links == "unix" else free_tcp_endpoint()
     with socks, Service(TransportConfig(listen=(ep,)), "floor", "plant", "plant") as svc:
@@ -204,6 +204,8 @@ def real_run(grid: str, ticks: int, per_process: int, links: str) -> dict:
 
 
 def main() -> None:
+    from apps.launcher import DEFAULT_LINKS, LINKS
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grid", default="B,D", help="grids, comma-separated")
     ap.add_argument("--ticks", type=int, default=5000)
@@ -214,18 +216,16 @@ def main() -> None:
     ap.add_argument("--no-real", action="store_true", help="skip the dvf up run")
     ap.add_argument("--pairs", type=int, default=1, help="floor and real run this many times, alternating; "
                     "with 2 or more their medians are printed too (the machine's speed drifts)")
-    ap.add_argument("--links", default=None, choices=("unix", "tcp"),
-                    help="how the processes link, in the floor and in dvf up (default: dvf up's)")
+    ap.add_argument("--links", default=DEFAULT_LINKS, choices=LINKS,
+                    help=f"how the processes link, in the floor and in dvf up (default {DEFAULT_LINKS}, dvf up's)")
     a = ap.parse_args()
-    from apps.launcher import DEFAULT_LINKS
-
     if a.node:
         node(a.node, a.grid, a.id.split(","), a.ticks, a.listen)
         return
     for grid in a.grid.split(","):
         grid = str(Path(grid).resolve()) if Path(grid).is_file() else grid  # the real run starts in the project
         for k in (int(x) for x in a.nodes_per_process.split(",")):
-            _compare(grid, a.ticks, k, a.no_real, max(1, a.pairs), a.links or DEFAULT_LINKS)
+            _compare(grid, a.ticks, k, a.no_real, max(1, a.pairs), a.links)
 
 
 def _compare(grid: str, ticks: int, k: int, no_real: bool, pairs: int, links: str) -> None:

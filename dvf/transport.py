@@ -68,21 +68,33 @@ def zenoh_config(tc: TransportConfig) -> zenoh.Config:
     return conf
 
 
+UNIX_SOCKET = "unixsock-stream/"  # the locator prefix of a unix-domain socket endpoint
+
+
+def unix_endpoint(path: Path | str) -> str:
+    """The zenoh endpoint of a unix-domain socket at `path`."""
+    return f"{UNIX_SOCKET}{path}"
+
+
+def unix_socket_path(endpoint: str) -> Path | None:
+    """The socket file of a unix-domain socket endpoint, or None for any other endpoint."""
+    return Path(endpoint.removeprefix(UNIX_SOCKET)) if endpoint.startswith(UNIX_SOCKET) else None
+
+
 def open_session(tc: TransportConfig) -> zenoh.Session:
     """Open a session; with connect endpoints, wait until one answers or raise TransportError."""
     if tc.zenoh_runtime:  # read by zenoh when it first starts a runtime, so before the first session
         os.environ.setdefault("ZENOH_RUNTIME", tc.zenoh_runtime)
-    for ep in tc.listen:  # a socket's directory may be gone since pids.json was written (a reboot cleans /tmp)
-        if ep.startswith("unixsock-stream/"):
-            Path(ep.removeprefix("unixsock-stream/")).parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    sockets = {ep: path for ep in tc.listen if (path := unix_socket_path(ep)) is not None}
+    for path in sockets.values():  # a socket's directory may be gone since pids.json was written (a reboot)
+        path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
     try:
         session = zenoh.open(zenoh_config(tc))
     except TransportError:
         raise
     except Exception as e:  # noqa: BLE001 - zenoh raises ZError
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-        held = [ep for ep in tc.listen if ep.startswith("unixsock-stream/") and "Unable to acquire lock" in msg
-                and ep.removeprefix("unixsock-stream/") in msg]
+        held = [ep for ep, path in sockets.items() if "Unable to acquire lock" in msg and str(path) in msg]
         if held:  # zenoh locks a socket file for as long as its listener lives (a stale one is taken over)
             raise TransportError(f"another process listens on {held[0]}: this process runs already (stop it "
                                  f"first), or give this one another --listen") from None
