@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -40,13 +41,15 @@ def _tick_of(payload: bytes) -> int:
 
 def node(endpoint: str, grid: str, names: list[str], ticks: int, listen: str) -> None:
     """Distributors `names` in this process on one session, each as the tick loop of a node moves."""
-    from dvf.service import Service
-    from dvf.transport import TransportConfig
+    from dvf.service import drive
+    from dvf.transport import ONE_THREAD, TransportConfig
     from plant.grid import load_grid
 
     g = load_grid(grid)
     nbrs = {n: [g.distributors[j] for j in g.neighbours[g.node_index(n)]] for n in names}
-    with Service(TransportConfig(connect=(endpoint,), listen=(listen,)), "floor", "node", names[0]) as svc:
+    lone = len(names) == 1  # inline and on one thread, as dvf's lone node; a group as serve_group runs it
+    tc = TransportConfig(connect=(endpoint,), listen=(listen,), **({"zenoh_runtime": ONE_THREAD} if lone else {}))
+    with _raw_service(tc, "node", names[0]) as svc:
         pubs = {}
         for n in names:  # what each node of a group declares, in its own name
             svc.subscribe(f"floor/obs/{n}", f"obs/{n}")
@@ -94,6 +97,7 @@ def node(endpoint: str, grid: str, names: list[str], ticks: int, listen: str) ->
             asked.clear()
 
         def take(item) -> None:
+            svc.taken += 1
             kind, _, n = item.tag.partition("/")
             if kind == "nb":
                 k = _tick_of(item.payload)
@@ -106,26 +110,48 @@ def node(endpoint: str, grid: str, names: list[str], ticks: int, listen: str) ->
             elif item.tag == "alive" and not item.delete:
                 live.add(item.key.split("/")[4])
 
-        def pump(done) -> bool:
+        def until(done):
             while not done():
-                item = svc.get(0.0) if asked else None  # a group's queued requests go when its inbox is dry
-                if item is None:
-                    if asked:
+                if asked:  # a group's queued requests go when its inbox is dry
+                    taken = svc.taken
+                    yield 0.0
+                    if svc.taken == taken:
                         flush()
-                    item = svc.get(30.0)
-                if item is None:
+                    continue
+                taken = svc.taken
+                yield 30.0
+                if svc.taken == taken and not done():
                     return False
-                take(item)
             return True
 
-        # A neighbour's token follows its subscriptions: once seen, puts to it are not lost.
-        if not pump(lambda: live >= {j for n in names for j in nbrs[n]}):
-            return
-        cpu0 = _cpu_s()
-        if not pump(lambda: all(t >= ticks for t in t_of.values())):
-            return
-        print(json.dumps({"tick_cpu_s": _cpu_s() - cpu0}), flush=True)  # the ticks' CPU, start-up left out
+        def steps():
+            # A neighbour's token follows its subscriptions: once seen, puts to it are not lost.
+            if not (yield from until(lambda: live >= {j for n in names for j in nbrs[n]})):
+                return None
+            cpu0 = _cpu_s()
+            if not (yield from until(lambda: all(t >= ticks for t in t_of.values()))):
+                return None
+            return _cpu_s() - cpu0
+
+        svc.take = take
+        cpu_s = drive(steps(), svc, inline=lone)
+        if cpu_s is not None:
+            print(json.dumps({"tick_cpu_s": cpu_s}), flush=True)  # the ticks' CPU, start-up left out
         del tokens
+
+
+def _raw_service(tc, role: str, ident: str):
+    """dvf's Service, every item (liveliness too) handed to its `take` undecoded: dvf's receive path, no decoding."""
+    from dvf.service import Service
+
+    class Raw(Service):
+        taken = 0  # items handed to take so far
+        take = None
+
+        def dispatch(self, item) -> None:
+            self.take(item)
+
+    return Raw(tc, "floor", role, ident)
 
 
 def _cpu_s() -> float:
@@ -135,8 +161,8 @@ def _cpu_s() -> float:
 
 def plant(grid: str, ticks: int, per_process: int, links: str) -> dict:
     from apps.launcher import grid_groups
-    from dvf.service import Service, wait_until
-    from dvf.transport import TransportConfig, free_tcp_endpoint, unix_endpoint
+    from dvf.service import drive
+    from dvf.transport import ONE_THREAD, TransportConfig, free_tcp_endpoint, unix_endpoint
     from plant.grid import load_grid
 
     g = load_grid(grid)
@@ -146,7 +172,9 @@ def plant(grid: str, ticks: int, per_process: int, links: str) -> dict:
         return unix_endpoint(f"{socks.name}/{name}.sock") if links == "unix" else "tcp/127.0.0.1:0"
 
     ep = own("plant") if links == "unix" else free_tcp_endpoint()
-    with socks, Service(TransportConfig(listen=(ep,)), "floor", "plant", "plant") as svc:
+    kids_env = dict(os.environ)  # before this process's session sets its own $ZENOH_RUNTIME
+    # Inline and on one thread, as dvf's plant: each request handled, and a tick's puts sent, where it arrives.
+    with socks, _raw_service(TransportConfig(listen=(ep,), zenoh_runtime=ONE_THREAD), "plant", "plant") as svc:
         svc.subscribe("floor/req/*", "req")
         svc.watch_liveliness(svc.keys.alive_all)
         groups = grid_groups(g, per_process)
@@ -155,33 +183,44 @@ def plant(grid: str, ticks: int, per_process: int, links: str) -> dict:
         svc.announce()
         kids = [subprocess.Popen([sys.executable, __file__, "--node", ep, "--grid", grid, "--id", ",".join(ds),
                                   "--ticks", str(ticks), "--listen", own(f"node-{ds[0]}")], stdout=subprocess.PIPE,
-                                 text=True) for ds in groups]
+                                 text=True, env=kids_env) for ds in groups]
         alive: set[str] = set()
+        got = [-1, 0]  # the tick being collected, and its requests so far
 
-        def all_live() -> bool:
-            item = svc.get(0.05)
-            if item is not None and item.tag == "alive" and not item.delete:
+        def take(item) -> None:
+            svc.taken += 1
+            if item.tag == "alive" and not item.delete:
                 alive.add(item.key.split("/")[4])
-            return alive >= set(g.distributors)
+            elif item.tag == "req" and _tick_of(item.payload) == got[0]:
+                got[1] += int.from_bytes(item.payload[-4:], "little")  # a group's message carries several
 
-        if not wait_until(all_live, 60.0, poll=0):
-            raise SystemExit("the node processes did not come up within 60 s")
-        time.sleep(0.5)  # let gossip finish linking the nodes to each other before timing
+        def steps():
+            deadline = time.monotonic() + 60.0
+            while not alive >= set(g.distributors):
+                if time.monotonic() > deadline:
+                    raise SystemExit("the node processes did not come up within 60 s")
+                yield 0.05
+            pause = time.monotonic() + 0.5  # let gossip finish linking the nodes to each other before timing
+            while time.monotonic() < pause:
+                yield pause - time.monotonic()
+            self0 = resource.getrusage(resource.RUSAGE_SELF)
+            stamps[0] = time.perf_counter()
+            for t in range(ticks):
+                got[:] = [t, 0]
+                body = t.to_bytes(4, "little") + PAYLOAD
+                for p in pubs:
+                    p.put(body)
+                while got[1] < g.n_dist:
+                    taken = svc.taken
+                    yield 30.0
+                    if svc.taken == taken:
+                        raise SystemExit(f"a request of tick {t} never came")
+                stamps[t + 1] = time.perf_counter()
+            return self0
+
+        svc.take = take
         stamps = np.empty(ticks + 1)
-        self0 = resource.getrusage(resource.RUSAGE_SELF)
-        stamps[0] = time.perf_counter()
-        for t in range(ticks):
-            body = t.to_bytes(4, "little") + PAYLOAD
-            for p in pubs:
-                p.put(body)
-            got = 0
-            while got < g.n_dist:
-                item = svc.get(30.0)
-                if item is None:
-                    raise SystemExit(f"a request of tick {t} never came")
-                if item.tag == "req" and _tick_of(item.payload) == t:
-                    got += int.from_bytes(item.payload[-4:], "little")  # a group's message carries several
-            stamps[t + 1] = time.perf_counter()
+        self0 = drive(steps(), svc, inline=True)
         self1 = resource.getrusage(resource.RUSAGE_SELF)
         node_cpu_s = [json.loads(k.communicate(timeout=30)[0].strip().splitlines()[-1])["tick_cpu_s"] for k in kids]
     dt = np.diff(stamps) * 1e6

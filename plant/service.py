@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -9,12 +10,12 @@ import numpy as np
 from dvf import wire
 from dvf.config import RunConfig
 from dvf.membership import Change
-from dvf.service import HELLO_EVERY_S, Role, RunError, Service, serve
+from dvf.service import HELLO_EVERY_S, Role, RunError, Service, Steps, serve
 from dvf.ticks import Timeline
-from dvf.transport import TransportConfig
+from dvf.transport import ONE_THREAD, ONE_WORKER, TransportConfig
 from plant import spaces, topology
 from plant.grid import load_grid
-from plant.sim import PlantSim
+from plant.sim import PlantSim, warm_kernels
 
 COST_BATCH = 32  # ticks of cost per message to the orchestrator
 COST_FLUSH_S = 0.05  # s; flush a partial batch at least this often
@@ -70,6 +71,7 @@ class Plant(Role):
     """The plant's tick loop: one run, batch of one."""
 
     ROLE = "plant"
+    INLINE = True  # each request handled, and the tick it completes solved and published, where it arrives
 
     def __init__(self, svc: Service, rc: RunConfig) -> None:
         super().__init__(svc, rc, "plant", "plant")
@@ -77,6 +79,9 @@ class Plant(Role):
         self.timeline = Timeline(rc.experiment.protocol, rc.experiment.learning)
         self.sim = PlantSim(self.grid, rc.experiment.protocol.seed, np.array([rc.trial]), rc.experiment.outages,
                             memo_solve=True, compiled=True)
+        # Compiled (or loaded from numba's cache) here, before the token: a tick runs in zenoh's receiving
+        # thread (INLINE), and a first compile there of a second or more would stall the session's leases.
+        warm_kernels(self.grid)
         self.topology_ticks = set(topology.changes(self.sim.outages))
         lv = self.sim.views
         self.names = self.grid.distributors
@@ -252,7 +257,7 @@ class Plant(Role):
         return tick
 
     # ---- the run -------------------------------------------------------------------------------
-    def start(self) -> bool:
+    def start(self) -> Steps:
         """Start when the orchestrator says so and every expected node's token is seen here.
 
         A node's subscriptions, declared before its token, are then known to this session too.
@@ -274,7 +279,7 @@ class Plant(Role):
             if time.monotonic() - last_hello > HELLO_EVERY_S and not self.duplicate():
                 self.hello(0, "ready")
                 last_hello = time.monotonic()
-            svc.pump(0.05)
+            yield 0.05
         t0 = self._restore()
         if t0 is None:
             t0 = 0
@@ -284,7 +289,7 @@ class Plant(Role):
         self.stamps[t0] = time.perf_counter()
         return True
 
-    def _collect(self, t: int) -> bool:
+    def _collect(self, t: int) -> Steps:
         """Gather tick t's requests until all expected are in (or the tick timeout passes) and it is granted."""
         self.t, self.reqs, self.via = t, {}, {}
         deadline = time.monotonic() + self.rc.tick_timeout_s
@@ -304,7 +309,7 @@ class Plant(Role):
             wait = deadline - time.monotonic()
             if wait <= 0 and granted and not self.exact:
                 return True  # missing requesters hold this tick
-            self.svc.pump(min(max(wait, 0.0), 0.5) if granted else 0.5)
+            yield min(max(wait, 0.0), 0.5) if granted else 0.5
         return False
 
     def _step(self, t: int) -> None:
@@ -331,7 +336,7 @@ class Plant(Role):
         if len(self.costs.pending) >= COST_BATCH or self.timeline.is_final(t + 1):
             self.costs.flush()
 
-    def ticks(self) -> None:
+    def ticks(self) -> Steps:
         """Every tick from the start (or the checkpoint) to the end of the run."""
         every = self.rc.checkpoint_every
         if self.republish is not None:  # the go of a recovery: the snapshot's tick goes out again
@@ -339,7 +344,7 @@ class Plant(Role):
             self._publish(*args)
             self.stamps[args[0]] = time.perf_counter()
         for t in range(self.t0, self.timeline.total):
-            if not self._collect(t):
+            if not (yield from self._collect(t)):
                 return
             self._step(t)
             self.t = t + 1
@@ -360,5 +365,7 @@ class Plant(Role):
 
 
 def main(tc: TransportConfig, rc: RunConfig) -> int:
-    """Run the plant of one distributed run (`dvf plant`)."""
+    """Run the plant of one distributed run (`dvf plant`); inline, it sends from zenoh's receiving thread too."""
+    if tc.zenoh_runtime == ONE_WORKER:
+        tc = dataclasses.replace(tc, zenoh_runtime=ONE_THREAD)
     return serve(lambda svc: Plant(svc, rc), tc, rc, "plant", "plant", "plant")

@@ -93,10 +93,10 @@ class PlantSim:
         return v
 
 
-def warm_kernels() -> None:
-    """Compile (or load from numba's cache) the kernels a plant process runs, e.g. while building an image."""
+def warm_kernels(grid: Grid | None = None) -> None:
+    """Compile (or load from numba's cache) the kernels a plant process runs on `grid` (default B)."""
     from plant.grid import load_grid
 
-    sim = PlantSim(load_grid("B"), 0, np.array([0]), memo_solve=True, compiled=True)
+    sim = PlantSim(load_grid("B") if grid is None else grid, 0, np.array([0]), memo_solve=True, compiled=True)
     sim.reset(0)
     sim.apply(np.zeros((1, sim.views.owner.size), dtype=np.int64), 0)

@@ -177,6 +177,21 @@ def test_dvf_up_equals_the_engine_over_either_links(tmp_path, how):
     assert ("unixsock-stream/" in argv) == ("unix" in how) and ("tcp/" in argv) == ("tcp" in how)
 
 
+@pytest.mark.timeout(300)
+def test_a_run_with_numbas_cache_empty_holds_no_tick(tmp_path):
+    # The plant's ticks run in zenoh's receiving thread: a first compile there (seconds) would stall its
+    # session's leases, and every node's link to it with them. It compiles before its token instead.
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}
+    p = subprocess.run([*DVF, "up", "--grid", "B", "--algorithm", "global", "--learn-steps", "300",
+                        "--eval-steps", "100", "--out", str(tmp_path / "run")], capture_output=True, text=True,
+                       timeout=240, cwd=ROOT, env=env)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert any((tmp_path / "numba-cache").iterdir())  # it did compile, into the empty cache
+    summary = read_summary(tmp_path / "run")
+    assert summary["held_ticks"] == 0
+    assert summary["runs"][0]["cost_series_sha256"] == engine_sha256("B", "global", steps_cfg(300, 100))
+
+
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_stops_every_process_cleanly(tmp_path, sig):
