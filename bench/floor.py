@@ -5,7 +5,8 @@ Usage: python bench/floor.py [--grid B,D] [--ticks 5000] [--nodes-per-process 1,
 One "plant" process puts an observation for every distributor and waits for every request; each
 distributor answers each observation with a request and a neighbour message and waits for its
 neighbours' messages, as `dvf up` does, with the same sessions, publishers and receive path
-(dvf.service), but no decoding, learning or physics. With --nodes-per-process K the distributors run
+(dvf.service: the plant and a lone node inline, handling each message in Zenoh's receiving thread
+and sending from it), but no decoding, learning or physics. With --nodes-per-process K the distributors run
 K to a process on one session, each with its own subscriptions and token, and the group sends its
 distributors' requests of a tick as one message and gets their observations as one, as node groups
 do (and the real run is `dvf up --nodes-per-process K`); each K in the list is measured in turn. Its

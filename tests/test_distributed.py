@@ -353,3 +353,15 @@ def test_a_process_runs_zenoh_on_one_worker_and_a_sender_unless_told_otherwise()
     assert session_threads(None, zenoh_runtime=ONE_THREAD) == {"rx"}  # a lone node's: sending there too
     assert {"acc", "net", "app"} <= session_threads(None, zenoh_runtime=None)  # zenoh's own default
     assert {"acc", "net", "app"} <= session_threads("(rx: (worker_threads: 2))")  # the user's setting decides
+
+
+@pytest.mark.timeout(120)
+def test_the_message_floor_runs_every_tick_alone_and_in_a_group():
+    # bench/floor.py's processes take dvf's receive path (the plant and a lone node inline): it must
+    # still get through every tick, and print its figures, as the README quotes them.
+    p = subprocess.run([sys.executable, "bench/floor.py", "--grid", "B", "--ticks", "300", "--nodes-per-process",
+                        "1,2", "--no-real"], capture_output=True, text=True, timeout=100, cwd=ROOT)
+    assert p.returncode == 0, p.stderr[-2000:]
+    lines = [ln for ln in p.stdout.splitlines() if "message floor" in ln]
+    assert [ln.split(",")[1].strip() for ln in lines] == ["1 per node process", "2 per node process"]
+    assert all(float(ln.split("(no computation): ")[1].split()[0]) > 0 for ln in lines)
