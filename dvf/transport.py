@@ -7,7 +7,7 @@ import os
 import secrets
 import socket
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import zenoh
@@ -45,6 +45,11 @@ class TransportConfig:
     # Zenoh's threads ($ZENOH_RUNTIME syntax), set in this process's environment before its first session
     # unless $ZENOH_RUNTIME is set already (which then decides); None keeps zenoh's own default.
     zenoh_runtime: str | None = ONE_WORKER
+
+
+def sending_inline(tc: TransportConfig) -> TransportConfig:
+    """`tc` sending on its receiving thread too (ONE_THREAD), for a process run inline; another runtime stays."""
+    return replace(tc, zenoh_runtime=ONE_THREAD) if tc.zenoh_runtime == ONE_WORKER else tc
 
 
 def zenoh_config(tc: TransportConfig) -> zenoh.Config:

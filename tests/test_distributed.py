@@ -18,7 +18,7 @@ from apps import launcher
 from dvf.config import ExperimentConfig, RunConfig
 from dvf.results import cost_sha256
 from dvf.service import Service
-from dvf.transport import ONE_THREAD, TransportConfig, free_tcp_endpoint
+from dvf.transport import TransportConfig, free_tcp_endpoint, sending_inline
 from engine.local import LocalEngine
 from node_agent.service import Node
 from orchestrator.service import Orchestrator
@@ -350,7 +350,9 @@ def test_a_zenoh_thread_keeps_its_python_thread_state_from_one_sample_to_the_nex
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="thread names from /proc")
 def test_a_process_runs_zenoh_on_one_worker_and_a_sender_unless_told_otherwise():
     assert session_threads(None) == {"rx", "tx"}  # accepting, connecting and the app's tasks handed to rx
-    assert session_threads(None, zenoh_runtime=ONE_THREAD) == {"rx"}  # a lone node's: sending there too
+    # An inline process's (the plant, a lone node): sending there too, unless another runtime was chosen.
+    assert session_threads(None, zenoh_runtime=sending_inline(TransportConfig()).zenoh_runtime) == {"rx"}
+    assert sending_inline(TransportConfig(zenoh_runtime=None)).zenoh_runtime is None
     assert {"acc", "net", "app"} <= session_threads(None, zenoh_runtime=None)  # zenoh's own default
     assert {"acc", "net", "app"} <= session_threads("(rx: (worker_threads: 2))")  # the user's setting decides
 
