@@ -162,7 +162,7 @@ class Hub:
 class Service:
     """A process's Zenoh edge: subscriptions feed one queue, read by the main thread (or, inline, by both).
 
-    Callbacks enqueue bytes; only with steps driven inline (a lone node, Inline) does zenoh's thread
+    Callbacks enqueue bytes; only with steps driven inline (the plant, a lone node: Inline) does zenoh's thread
     also decode and handle them. Use as a context manager: leaving it undeclares everything and
     closes the session, which a zenoh process needs in order to exit at all.
     """
