@@ -43,13 +43,14 @@ def _tick_of(payload: bytes) -> int:
 def node(endpoint: str, grid: str, names: list[str], ticks: int, listen: str) -> None:
     """Distributors `names` in this process on one session, each as the tick loop of a node moves."""
     from dvf.service import drive
-    from dvf.transport import ONE_THREAD, TransportConfig
+    from dvf.transport import TransportConfig, sending_inline
     from plant.grid import load_grid
 
     g = load_grid(grid)
     nbrs = {n: [g.distributors[j] for j in g.neighbours[g.node_index(n)]] for n in names}
     lone = len(names) == 1  # inline and on one thread, as dvf's lone node; a group as serve_group runs it
-    tc = TransportConfig(connect=(endpoint,), listen=(listen,), **({"zenoh_runtime": ONE_THREAD} if lone else {}))
+    tc = TransportConfig(connect=(endpoint,), listen=(listen,))
+    tc = sending_inline(tc) if lone else tc
     with _raw_service(tc, "node", names[0]) as svc:
         pubs = {}
         for n in names:  # what each node of a group declares, in its own name
@@ -163,7 +164,7 @@ def _cpu_s() -> float:
 def plant(grid: str, ticks: int, per_process: int, links: str) -> dict:
     from apps.launcher import grid_groups
     from dvf.service import drive
-    from dvf.transport import ONE_THREAD, TransportConfig, free_tcp_endpoint, unix_endpoint
+    from dvf.transport import TransportConfig, free_tcp_endpoint, sending_inline, unix_endpoint
     from plant.grid import load_grid
 
     g = load_grid(grid)
@@ -175,7 +176,7 @@ def plant(grid: str, ticks: int, per_process: int, links: str) -> dict:
     ep = own("plant") if links == "unix" else free_tcp_endpoint()
     kids_env = dict(os.environ)  # before this process's session sets its own $ZENOH_RUNTIME
     # Inline and on one thread, as dvf's plant: each request handled, and a tick's puts sent, where it arrives.
-    with socks, _raw_service(TransportConfig(listen=(ep,), zenoh_runtime=ONE_THREAD), "plant", "plant") as svc:
+    with socks, _raw_service(sending_inline(TransportConfig(listen=(ep,))), "plant", "plant") as svc:
         svc.subscribe("floor/req/*", "req")
         svc.watch_liveliness(svc.keys.alive_all)
         groups = grid_groups(g, per_process)

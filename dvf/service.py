@@ -26,7 +26,7 @@ from dvf.errors import RunError
 from dvf.health import Heartbeat
 from dvf.membership import Change, Membership
 from dvf.signals import Stop, defers_signals, install_signal_handlers
-from dvf.transport import TransportConfig, has_links, open_session
+from dvf.transport import TransportConfig, has_links, open_session, sending_inline
 
 HELLO_EVERY_S = 0.5  # s between repeated hello / ready logs while a process waits to start
 # s an older live instance of this very process may take to vanish before this one refuses to run:
@@ -409,14 +409,17 @@ class Role:
                 "startup_s": None if self._started is None else round(self._started[1], 3),
                 "rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
 
-    def run(self) -> int:
-        """start(), ticks(), stop(); returns stop()'s exit code (0 if the run never got going).
+    @classmethod
+    def runs_inline(cls) -> bool:
+        """Whether run() drives this role inline (see drive): if it asks to, unless $DVF_INLINE=0 or $DVF_PROFILE.
 
-        Inline (see drive) for a role that asks for it, except under $DVF_PROFILE, whose profiler sees
-        the main thread only.
+        cProfile ($DVF_PROFILE) sees the main thread only.
         """
-        inline = self.INLINE and not os.environ.get("DVF_PROFILE") and os.environ.get("DVF_INLINE", "1") == "1"
-        return drive(self.steps(), self.svc, inline=inline)
+        return cls.INLINE and not os.environ.get("DVF_PROFILE") and os.environ.get("DVF_INLINE", "1") == "1"
+
+    def run(self) -> int:
+        """start(), ticks(), stop(); returns stop()'s exit code (0 if the run never got going)."""
+        return drive(self.steps(), self.svc, inline=self.runs_inline())
 
     def steps(self) -> Steps:
         """run() as steps, which serve_group interleaves with other roles' (start and ticks may be steps too)."""
@@ -574,12 +577,15 @@ class Role:
 
 
 def serve(make: Callable[[Service], Role], tc: TransportConfig, rc: RunConfig, role: str, ident: str,
-          profile_name: str, stopped_code: int = 0) -> int:
+          profile_name: str, stopped_code: int = 0, inline: bool = False) -> int:
     """Run one role process: signals, session, role; SIGTERM or Ctrl-C ends it cleanly with `stopped_code`.
 
     A stop that comes after the role has said bye (while it saves or closes) keeps the role's exit code.
+    `inline`: the role runs inline (Role.runs_inline), so zenoh sends from its receiving thread too.
     """
     install_signal_handlers()
+    if inline:
+        tc = sending_inline(tc)
     the_role: Role | None = None
     try:
         with Service(tc, rc.run_id, role, ident) as svc:

@@ -14,7 +14,7 @@ from dvf.config import RunConfig
 from dvf.membership import Change
 from dvf.service import HELLO_EVERY_S, Role, RunError, Service, Steps, serve, serve_group
 from dvf.ticks import Timeline, act_and_value
-from dvf.transport import TransportConfig, sending_inline
+from dvf.transport import TransportConfig
 from node_agent import qlearning as ql
 from node_agent.agent import TabularAgents, scalar_face, tables_sha256
 from node_agent.weights import SPARSE_WEIGHTS_MIN_DIST, needs_neighbours, weight_rows
@@ -525,8 +525,8 @@ def main(tc: TransportConfig, rc: RunConfig, names: list[str]) -> int:
     "Large grids").
     """
     if len(names) == 1:
-        # A lone node runs inline: it sends from the receiving thread too.
-        return serve(lambda svc: Node(svc, rc, names[0]), sending_inline(tc), rc, "node", names[0], f"node-{names[0]}")
+        return serve(lambda svc: Node(svc, rc, names[0]), tc, rc, "node", names[0], f"node-{names[0]}",
+                     inline=Node.runs_inline())
     group = f"{names[0]}-{names[-1]}"
     batch = GroupBatch(group, len(names))
     return serve_group(lambda svc, name: Node(svc, rc, name, batch=batch), tc, rc, "node", names,

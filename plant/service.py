@@ -11,7 +11,7 @@ from dvf.config import RunConfig
 from dvf.membership import Change
 from dvf.service import HELLO_EVERY_S, Role, RunError, Service, Steps, serve
 from dvf.ticks import Timeline
-from dvf.transport import TransportConfig, sending_inline
+from dvf.transport import TransportConfig
 from plant import spaces, topology
 from plant.grid import load_grid
 from plant.sim import PlantSim, warm_kernels
@@ -365,4 +365,4 @@ class Plant(Role):
 
 def main(tc: TransportConfig, rc: RunConfig) -> int:
     """Run the plant of one distributed run (`dvf plant`); inline, it sends from zenoh's receiving thread too."""
-    return serve(lambda svc: Plant(svc, rc), sending_inline(tc), rc, "plant", "plant", "plant")
+    return serve(lambda svc: Plant(svc, rc), tc, rc, "plant", "plant", "plant", inline=Plant.runs_inline())
