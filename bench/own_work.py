@@ -1,6 +1,7 @@
 """A node's and the plant's own work per tick: the real roles, each alone in a process, fed from their inbox.
 
 Usage: python bench/own_work.py [--grid B] [--node D1] [--ticks 4000] [--repeat 5] [--against DIR] [--instructions]
+                                [--breakdown]
 
 Each role runs its whole tick loop (inbox, decoding, checks, its work, puts) as in `dvf up`, with
 its checkpoints as there, on a Zenoh session of its own with nobody listening: what it would
@@ -13,6 +14,12 @@ DIR (a git worktree of another commit, say) in the same way, alternating with th
 --instructions counts the main thread's instructions per tick instead (valgrind's callgrind; the
 feed's own building taken off by timing it alone): a count moves little with the machine's load,
 so two checkouts compare on a noisy machine where CPU times spread 2x.
+--breakdown prints where a role's tick goes instead, as shares of its time under cProfile (which adds
+a cost to every Python call, so a part made of many small calls looks larger than it is: a rough
+split, not timings): decoding, the numerical work (a node's acting and
+learning kernels, the plant's physics), sending (encoding and putting), taking items from the inbox,
+and the rest, which is the role's own tick loop in Python (its steps, handlers and checks, waits and
+bookkeeping).
 """
 
 from __future__ import annotations
@@ -74,8 +81,11 @@ def _feed(role: str, grid: str, name: str, ticks: int, ckpt_dir: str):
     return rc, items
 
 
-def role_cpu_s(role: str, grid: str, name: str, ticks: int) -> float:
-    """Main-thread CPU seconds of one role's whole run of `ticks` ticks, fed from its inbox."""
+def role_cpu_s(role: str, grid: str, name: str, ticks: int, profile=None) -> float:
+    """Main-thread CPU seconds of one role's whole run of `ticks` ticks, fed from its inbox.
+
+    `profile` (a cProfile.Profile) is enabled from the first tick to the last.
+    """
     from dvf.service import Service, as_steps, drive
     from dvf.transport import TransportConfig, free_tcp_endpoint
 
@@ -95,7 +105,13 @@ def role_cpu_s(role: str, grid: str, name: str, ticks: int) -> float:
 
             def timed_ticks():  # from the first tick on: start-up (and a first compile) left out
                 cpu0[0] = time.thread_time()
-                return (yield from as_steps(ticks_of()))
+                if profile is not None:
+                    profile.enable()
+                try:
+                    return (yield from as_steps(ticks_of()))
+                finally:
+                    if profile is not None:
+                        profile.disable()
 
             r.ticks = timed_ticks
             drive(r.steps(), svc)
@@ -150,6 +166,43 @@ def instructions_per_tick(role: str, grid: str, name: str, ticks: int, checkout:
     return (run - feed) / (ticks - short)
 
 
+def _parts(role: str) -> dict[str, list]:
+    """The functions whose whole time makes each part of a tick (none calls another's)."""
+    from dvf import wire
+    from dvf.service import Service
+
+    parts = {"decoding": [wire.decode], "sending (encode and put)": [Service.put], "the inbox": [Service.get]}
+    if role == "node":
+        from dvf.ticks import act_and_value
+        from node_agent.agent import KernelTable, OneTable
+        from node_agent.qlearning import weighted_sum_one
+        parts["acting and learning (the kernels)"] = [act_and_value, OneTable.learn, KernelTable.learn,
+                                                      weighted_sum_one]
+    else:
+        from plant.sim import PlantSim
+        parts["the physics (apply and reset)"] = [PlantSim.apply, PlantSim.reset]
+    return parts
+
+
+def breakdown(role: str, grid: str, name: str, ticks: int) -> dict[str, float]:
+    """Each part's share of a role's ticks under cProfile (_parts); "the rest" is its tick loop's own Python."""
+    import cProfile
+    import pstats
+
+    role_cpu_s(role, grid, name, 8)  # numba's cache written, the imports done
+    prof = cProfile.Profile()
+    role_cpu_s(role, grid, name, ticks, prof)
+    stats = pstats.Stats(prof).stats
+    total = sum(tt for _, _, tt, _, _ in stats.values())
+    cum = {(f, line, fn): ct for (f, line, fn), (_, _, _, ct, _) in stats.items()}
+    shares = {}
+    for part, fns in _parts(role).items():
+        codes = [f.__code__ for f in fns]
+        shares[part] = sum(cum.get((c.co_filename, c.co_firstlineno, c.co_name), 0.0) for c in codes) / total
+    shares["the rest (the tick loop's own Python)"] = 1.0 - sum(shares.values())
+    return shares
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grid", default="B")
@@ -161,6 +214,8 @@ def main() -> None:
     ap.add_argument("--instructions", action="store_true",
                     help="count the main thread's instructions per tick under valgrind instead of timing its CPU "
                          "(deterministic on a noisy machine; try --ticks 2000)")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="print where each role's tick goes (shares under cProfile) instead of timing it")
     ap.add_argument("--child", choices=("node", "plant"), help=argparse.SUPPRESS)
     ap.add_argument("--feed-only", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -168,12 +223,29 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as d:
             _feed(a.child, a.grid, a.node, a.ticks, d)
         return
+    if a.child and a.breakdown:
+        print(json.dumps(breakdown(a.child, a.grid, a.node, a.ticks)))
+        return
     if a.child:
         print(json.dumps({"cpu_s": role_cpu_s(a.child, a.grid, a.node, a.ticks)}))
         return
     if a.instructions and shutil.which("valgrind") is None:
         raise SystemExit("--instructions needs valgrind on the PATH (apt-get install valgrind)")
     checkouts = [ROOT] + ([Path(a.against).resolve()] if a.against else [])
+    if a.breakdown:
+        for role in a.roles.split(","):
+            for c in checkouts:
+                p = subprocess.run([sys.executable, __file__, "--child", role, "--breakdown", "--grid", a.grid,
+                                    "--node", a.node, "--ticks", str(a.ticks)],
+                                   env={**os.environ, "PYTHONPATH": str(c)}, cwd=c, capture_output=True, text=True,
+                                   check=False)
+                if p.returncode != 0:
+                    raise SystemExit(f"the {role} run in {c} failed: {p.stderr.strip().splitlines()[-1:]}")
+                shares = json.loads(p.stdout.strip().splitlines()[-1])
+                what = f"node {a.node}" if role == "node" else "the plant"
+                print(f"grid {a.grid}, {what}, {c}, share of its ticks under cProfile: "
+                      + "; ".join(f"{part} {100 * v:.0f} %" for part, v in shares.items()))
+        return
     for role in a.roles.split(","):
         for c in checkouts:  # once untimed: numba's cache of each checkout is then written
             per_tick_us(role, a.grid, a.node, 8, c)

@@ -367,3 +367,17 @@ def test_the_message_floor_runs_every_tick_alone_and_in_a_group():
     lines = [ln for ln in p.stdout.splitlines() if "message floor" in ln]
     assert [ln.split(",")[1].strip() for ln in lines] == ["1 per node process", "2 per node process"]
     assert all(float(ln.split("(no computation): ")[1].split()[0]) > 0 for ln in lines)
+
+
+@pytest.mark.timeout(120)
+def test_the_own_work_breakdown_finds_each_part_on_the_ticks_path():
+    # bench/own_work.py --breakdown names the functions that make each part of a tick; one no longer on
+    # the path (renamed, or bypassed) would read as 0 % and pass its time to "the rest" unseen.
+    p = subprocess.run([sys.executable, "bench/own_work.py", "--breakdown", "--ticks", "300"],
+                       capture_output=True, text=True, timeout=100, cwd=ROOT)
+    assert p.returncode == 0, p.stderr[-2000:]
+    lines = p.stdout.splitlines()
+    assert [ln.split(",")[1].strip() for ln in lines] == ["node D1", "the plant"]
+    for ln in lines:
+        shares = [float(part.rsplit(" ", 2)[-2]) for part in ln.split("cProfile: ")[1].split("; ")]
+        assert len(shares) == 5 and all(v > 0 for v in shares) and 98 <= sum(shares) <= 102, ln
