@@ -9,7 +9,11 @@ On that network a node is killed with SIGKILL and restarted, and another node's 
 
 While the link is down the healthy processes stall too (zenoh 1.10 closes the dead peer's TCP
 socket with SO_LINGER 10 s, a blocking close() in its RX runtime threads, until the link is back
-or 10 s pass); the test prints how many ticks completed during the cut but does not assert it.
+or 10 s pass); the test prints how many ticks completed during the cut but does not assert it,
+nor that the plant held the cut-off node for any tick: when the stall lasts until the link is
+back, the node can be back before the plant ever goes on without it (0 ticks held in about 1 run
+in 3, with the plant inline and before it). It asserts that the node's loss is
+noticed, that it comes back, and that no tick of the run's last stretch goes on without it.
 """
 
 from __future__ import annotations
@@ -266,7 +270,6 @@ def test_separate_hosts_kill_9_restart_and_link_cut(lab, tmp_path):
     assert rc == 0, f"orchestrator exit code {rc}\n{_tail(tmp_path)}"
     assert any(e["event"] == "done" for e in evs)
     held_d1, held_d2 = _held(evs, "D1"), _held(evs, "D2")
-    assert 0 < held_d1 < LEARN_STEPS and 0 < held_d2 < LEARN_STEPS
     d2_events = [e for e in evs[after_leave:] if e.get("who") == "node/D2" and e["event"] != "cost"]
     # How the healthy processes fared while D2 was cut off (reported, not asserted: see the module doc).
     during = [e for e in evs[mark:] if e["time"] <= join2["time"]]
@@ -282,6 +285,10 @@ def test_separate_hosts_kill_9_restart_and_link_cut(lab, tmp_path):
     print(f"  during the cut: {len(stamps)} ticks completed, {all_held} held by every node, longest pause "
           f"{gap:.2f} s, other processes seen leaving: {others or 'none'}")
     print(f"D2 after the cut: {[e['event'] for e in d2_events][:10]}")
+    assert 0 < held_d1 < LEARN_STEPS and held_d2 < LEARN_STEPS
+    # Both back for good: the last stretch of the run holds neither (each would be held to the end if not).
+    late = [e for e in evs if e["event"] == "cost" and e["tick"] >= LEARN_STEPS - 1000]
+    assert late and not any({"D1", "D2"} & set(e.get("held", [])) for e in late), "a node did not take part again"
     summary = read_summary(out)
     assert summary["nodes"]["D2"]["updates"] > 0 and summary["nodes"]["D1"]["updates"] > 0
 
