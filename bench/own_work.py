@@ -141,7 +141,11 @@ def _main_thread_instructions(args: list[str], checkout: Path) -> int:
         out = Path(d) / "cg.out"
         p = subprocess.run(["valgrind", "--tool=callgrind", "--separate-threads=yes", f"--callgrind-out-file={out}",
                             sys.executable, __file__, *args],
-                           env={**os.environ, "PYTHONPATH": str(checkout), "PYTHONHASHSEED": "0"}, cwd=checkout,
+                           # One BLAS thread: valgrind runs one thread at a time, so OpenBLAS's other threads'
+                           # spinning would be counted as the plant's (10.7 M instead of 0.62 M a tick on grid B;
+                           # a run's CPU is the same with and without it).
+                           env={**os.environ, "PYTHONPATH": str(checkout), "PYTHONHASHSEED": "0",
+                                "OPENBLAS_NUM_THREADS": "1"}, cwd=checkout,
                            capture_output=True, text=True, check=False)
         if p.returncode != 0:
             raise SystemExit(f"the run in {checkout} under valgrind failed: {p.stderr.strip().splitlines()[-1:]}")

@@ -547,13 +547,16 @@ class Role:
 
     def wait_steps(self, ready: Callable[[], bool], timeout_s: float, stoppable: bool = True) -> Steps:
         """wait() as steps (a role in a group never blocks its thread); `stoppable` False: a stop does not end it."""
+        if ready():  # most waits of a tick find what they wait for already there
+            return True
         deadline = time.monotonic() + timeout_s
-        while not ready():
+        while True:
             left = deadline - time.monotonic()
             if (self.stopped and stoppable) or left <= 0:
                 return False
             yield min(left, 0.5)
-        return True
+            if ready():
+                return True
 
     def duplicate(self) -> bool:
         """Whether an older instance of this process is live (this one must not take part yet).

@@ -47,6 +47,7 @@ class Node(Role):
         i = self.i = g.node_index(name)
         self.n = g.n_dist
         self.timeline = Timeline(rc.experiment.protocol, rc.experiment.learning)
+        self.total_ticks = self.timeline.total  # asked of every message
         self.neighbours = tuple(g.distributors[j] for j in g.neighbours[i])
         self.index = {j: g.node_index(j) for j in self.neighbours}  # neighbour -> distributor index
         self.views = spaces.view_index(g).select(np.array([i]))
@@ -57,6 +58,7 @@ class Node(Role):
         # with many lines) through the kernels. Either way the same bits.
         self.table = scalar_face(self.agents)
         self.action_mult = tuple(self.views.action_mult.tolist())  # a request is (a // mult) % 3 - 1
+        self._requests_of: dict[int, tuple[int, ...]] = {}  # action -> its requests, as the node takes them
         self.need_r, self.need_v = needs_neighbours(rc.algorithm)
         self.n_states = int(g.n_states[i])
         self.outages = topology.for_grid(g, rc.experiment.outages)
@@ -185,7 +187,7 @@ class Node(Role):
             self.svc.bad["bad-state"] += 1
         elif m.reward is not None and abs(m.reward) > self.max_reward:
             self.svc.bad["out-of-range"] += 1
-        elif m.tick > self.timeline.total:
+        elif m.tick > self.total_ticks:
             self.svc.bad["future"] += 1
         elif self.t is not None and m.tick < self.t and not self.replay:
             self.svc.bad["stale"] += 1
@@ -206,7 +208,7 @@ class Node(Role):
         if abs(m.value) > self.max_value or (m.reward is not None and abs(m.reward) > self.max_reward):
             self.svc.bad["out-of-range"] += 1  # no such value or reward in this model; it would poison the table
             return
-        if m.tick > self.timeline.total:
+        if m.tick > self.total_ticks:
             self.svc.bad["future"] += 1
             return
         if self.t is not None and m.tick < self.t and not 0 < m.tick <= self.timeline.protocol.learn_steps:
@@ -324,27 +326,30 @@ class Node(Role):
         return False
 
     def _wait_or_give_up(self, ready, what: str) -> Steps:
-        """wait() for `what` up to the run's give-up time; RunError if it never comes (False if stopped)."""
+        """wait() for `what` up to the run's give-up time; RunError if it never comes (False if stopped).
+
+        `what` may name the tick waited at as {t}: it is formatted only if the wait gives up.
+        """
         if (yield from self.wait_steps(ready, self.rc.give_up_s)):
             return True
         if self.stopped:
             return False
-        raise RunError(f"node {self.name}: no {what} for {self.rc.give_up_s:g} s at tick {self.t}; "
+        raise RunError(f"node {self.name}: no {what.format(t=self.t)} for {self.rc.give_up_s:g} s at tick {self.t}; "
                        f"is the plant (or the orchestrator) alive? restart it with its argv from pids.json")
 
     def _next_observation(self) -> Steps:
         """The observation to act on next (following a plant that skipped ahead or went back), or None if stopped."""
         if self.exact:  # tick by tick, never a jump
-            if not (yield from self._wait_or_give_up(lambda: self.t in self.obs, f"observation of tick {self.t}")):
+            if not (yield from self._wait_or_give_up(lambda: self.t in self.obs, "observation of tick {t}")):
                 return None
             if self.rc.algorithm == "global" and self.s_prev is not None and self.timeline.learns(self.t - 1) \
                     and not (yield from self._wait_or_give_up(lambda: self.t in self.grw,
-                                                              f"global reward of tick {self.t}")):
+                                                              "global reward of tick {t}")):
                 return None
             return self.obs.pop(self.t)
         if not (yield from self._wait_or_give_up(lambda t=self.t: bool(self.obs) and (self.replay
                                                                                       or max(self.obs) >= t),
-                                                 f"observation of tick {self.t} or later")):
+                                                 "observation of tick {t} or later")):
             return None
         t = max(self.obs)
         if t != self.t:
@@ -356,7 +361,7 @@ class Node(Role):
         self.replay = False
         learning = self.s_prev is not None and self.timeline.learns(t - 1)
         if self.rc.algorithm == "global" and learning and not (yield from self._wait_or_give_up(
-                lambda: t in self.grw, f"global reward of tick {t}")):
+                lambda: t in self.grw, "global reward of tick {t}")):
             return None
         return self.obs.pop(t)
 
@@ -366,7 +371,9 @@ class Node(Role):
         s_next, s_reset = o.state, o.act_state
         a, v_next = act_and_value(self.table, t, s_next, s_reset, o.final)
         if a is not None:
-            requests = tuple((a // m) % 3 - 1 for m in self.action_mult)  # spaces.requests of one node
+            requests = self._requests_of.get(a)
+            if requests is None:  # spaces.requests of one node, for each action it takes
+                requests = self._requests_of[a] = tuple((a // m) % 3 - 1 for m in self.action_mult)
             req = wire.make(wire.Request, keys.run, t, self.name, lines=self.lines, requests=requests)
             if self.batch is None:
                 self.svc.put(self.req_key, req)
@@ -390,8 +397,9 @@ class Node(Role):
             if self.s_prev is not None and self.timeline.learns(t - 1) and o.reward is not None:
                 yield from self._learn(t, o.reward, v_next, o.final)
             for inbox in (self.obs, self.nb, self.grw):
-                for k in [k for k in inbox if k <= t]:
-                    del inbox[k]
+                if inbox and min(inbox) <= t:
+                    for k in [k for k in inbox if k <= t]:
+                        del inbox[k]
             if o.final:
                 return
             self.s_prev, self.a_prev = s_act, a
@@ -446,9 +454,8 @@ class Node(Role):
                 self.partial_ticks += 1
                 self.svc.log(t, "timeout", missing=[j for j in self._expected(t) if j not in self.nb.get(t, {})])
         linked = self._linked(t - 1)
-        got = {j: m for j, m in self.nb.get(t, {}).items() if j in linked}
         # F over the linked neighbours that reported for this tick (all of them in a clean run).
-        by_index = {self.index[j]: m for j, m in got.items()}
+        by_index = {self.index[j]: m for j, m in self.nb.get(t, {}).items() if j in linked}
         (r_cols, wr), (v_cols, wv) = self._weight_rows(tuple(sorted(by_index)))
         if self.rc.algorithm == "global":
             reward_term = self.grw.pop(t)

@@ -111,6 +111,18 @@ def make_node(tmp_path: Path) -> Node:
     return node
 
 
+def test_a_node_that_waits_in_vain_gives_up_with_one_line_naming_what_and_the_tick(tmp_path):
+    node = make_node(tmp_path)
+    node.rc.__dict__["give_up_s"] = 0.0  # the wait runs out at once (a cached property of the frozen config)
+    node.t = 7
+    with pytest.raises(RunError, match=r"^node D0: no observation of tick 7 or later for 0 s at tick 7; "
+                                       r"is the plant .* alive\? restart it with its argv from pids.json$"):
+        list(node._next_observation())
+    node.t, node.exact = 9, True  # exact recovery waits for that very tick
+    with pytest.raises(RunError, match=r"^node D0: no observation of tick 9 for 0 s at tick 9; "):
+        list(node._next_observation())
+
+
 def test_a_far_future_tick_does_not_change_whom_a_node_waits_for(tmp_path):
     """Finding 3: an nb message with tick 10^9 (or any tick outside the window) leaves membership alone."""
     node = make_node(tmp_path)
