@@ -124,15 +124,19 @@ def role_cpu_s(role: str, grid: str, name: str, ticks: int, profile=None) -> flo
 
 def per_tick_us(role: str, grid: str, name: str, ticks: int, checkout: Path) -> float:
     """us of main-thread CPU per tick, start-up taken off: runs of ticks / 4 and of ticks, in fresh processes."""
-    out = []
-    for n in (ticks // 4, ticks):
-        p = subprocess.run([sys.executable, __file__, "--child", role, "--grid", grid, "--node", name,
-                            "--ticks", str(n)], env={**os.environ, "PYTHONPATH": str(checkout)}, cwd=checkout,
-                           capture_output=True, text=True, check=False)
-        if p.returncode != 0:
-            raise SystemExit(f"the {role} run in {checkout} failed: {p.stderr.strip().splitlines()[-1:]}")
-        out.append(json.loads(p.stdout.strip().splitlines()[-1])["cpu_s"])
+    out = [_child(role, checkout, "--grid", grid, "--node", name, "--ticks", str(n))["cpu_s"]
+           for n in (ticks // 4, ticks)]
     return (out[1] - out[0]) / (ticks - ticks // 4) * 1e6
+
+
+def _child(role: str, checkout: Path, *args: str) -> dict:
+    """What `python bench/own_work.py --child ROLE ARGS` prints last (JSON), run on `checkout`'s code."""
+    p = subprocess.run([sys.executable, __file__, "--child", role, *args],
+                       env={**os.environ, "PYTHONPATH": str(checkout)}, cwd=checkout, capture_output=True, text=True,
+                       check=False)
+    if p.returncode != 0:
+        raise SystemExit(f"the {role} run in {checkout} failed: {p.stderr.strip().splitlines()[-1:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
 
 
 def _main_thread_instructions(args: list[str], checkout: Path) -> int:
@@ -239,13 +243,7 @@ def main() -> None:
     if a.breakdown:
         for role in a.roles.split(","):
             for c in checkouts:
-                p = subprocess.run([sys.executable, __file__, "--child", role, "--breakdown", "--grid", a.grid,
-                                    "--node", a.node, "--ticks", str(a.ticks)],
-                                   env={**os.environ, "PYTHONPATH": str(c)}, cwd=c, capture_output=True, text=True,
-                                   check=False)
-                if p.returncode != 0:
-                    raise SystemExit(f"the {role} run in {c} failed: {p.stderr.strip().splitlines()[-1:]}")
-                shares = json.loads(p.stdout.strip().splitlines()[-1])
+                shares = _child(role, c, "--breakdown", "--grid", a.grid, "--node", a.node, "--ticks", str(a.ticks))
                 what = f"node {a.node}" if role == "node" else "the plant"
                 print(f"grid {a.grid}, {what}, {c}, share of its ticks under cProfile: "
                       + "; ".join(f"{part} {100 * v:.0f} %" for part, v in shares.items()))
