@@ -114,3 +114,45 @@ def _t_975(dof: int) -> float:
     from scipy import stats  # on first use: importing scipy.stats would lengthen every role process's start-up
 
     return float(stats.t.ppf(0.975, dof))
+
+
+class Departures:
+    """What may make a distributed run's result differ from a clean run's: held ticks, severed neighbours, restarts.
+
+    Fed from the run's own events as they come (the orchestrator); `severed()` and `reasons()` go into
+    summary.json, so that a run that silently ran on without someone says so.
+    """
+
+    def __init__(self) -> None:
+        self._open: dict[tuple[str, str], int] = {}  # (node, neighbour) -> tick the node stopped hearing it
+        self._spans: list[dict] = []
+        self.restarts: list[tuple[str, int]] = []  # (role/id, checkpoint tick) restored while the run went on
+
+    def left(self, node: str, neighbour: str, tick: int) -> None:
+        """`node` stopped hearing `neighbour` at `tick` (its liveliness token went)."""
+        self._open.setdefault((node, neighbour), tick)
+
+    def joined(self, node: str, neighbour: str, tick: int) -> None:
+        """`node` heard `neighbour` again from `tick` on."""
+        start = self._open.pop((node, neighbour), None)
+        if start is not None:
+            self._spans.append({"node": node, "neighbour": neighbour, "from_tick": start, "to_tick": tick})
+
+    def restored(self, who: str, tick: int) -> None:
+        """Process `who` came back from its checkpoint of `tick` and rejoined where the run was (continue)."""
+        self.restarts.append((who, tick))
+
+    def severed(self, end_tick: int) -> list[dict]:
+        """Every span in which a node went on without a neighbour, the open ones ending at `end_tick`."""
+        still = [{"node": n, "neighbour": j, "from_tick": t, "to_tick": end_tick} for (n, j), t in self._open.items()]
+        return sorted(self._spans + still, key=lambda s: (s["from_tick"], s["node"], s["neighbour"]))
+
+    def reasons(self, held_ticks: int, end_tick: int) -> list[str]:
+        """One line per cause that may make this run's cost series differ from a clean run's ([] for none)."""
+        out = [f"{held_ticks} held ticks (a node's request missed its tick)"] if held_ticks else []
+        for s in self.severed(end_tick):
+            out.append(f"{s['node']} went on without neighbour {s['neighbour']} from tick {s['from_tick']} "
+                       f"to {s['to_tick']}")
+        out += [f"{who} restarted from its checkpoint of tick {t} and rejoined (--recovery continue)"
+                for who, t in self.restarts]
+        return out

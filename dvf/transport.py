@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import secrets
@@ -45,6 +46,40 @@ class TransportConfig:
     # Zenoh's threads ($ZENOH_RUNTIME syntax), set in this process's environment before its first session
     # unless $ZENOH_RUNTIME is set already (which then decides); None keeps zenoh's own default.
     zenoh_runtime: str | None = ONE_WORKER
+    # The Zenoh id this session takes (32 hex digits; None: a random one) and the ids of the run's members
+    # (member_zids): puts toward any other session (an observer) drop when its link backs up rather than
+    # wait, so that no reader outside the run can slow it (docs/distributed.md#observers).
+    zid: str | None = None
+    members: tuple[str, ...] = ()
+
+
+# Microseconds a put toward a backed-up observer waits for room before it is dropped (zenoh's default is
+# 1000): only non-members' puts are droppable, and a stalled reader must cost a run's sender nothing.
+OBSERVER_WAIT_BEFORE_DROP_US = 0
+MEMBER_ROLES = ("orchestrator", "plant", "router")  # with one "node" id per distributor
+
+
+def member_zid(run_id: str, role: str, ident: str) -> str:
+    """The Zenoh id of process `role/ident` of run `run_id`: the same on every host, so every member knows it.
+
+    A node group's process takes the id of its first distributor. Zenoh refuses a second session with an
+    id it is linked to already, so a process started twice is kept off the run by the network itself.
+    """
+    digest = hashlib.sha256(f"dvf-member\0{run_id}\0{role}\0{ident}".encode()).hexdigest()[:32]
+    return digest if digest[0] != "0" else "1" + digest[1:]  # zenoh refuses an id with a leading 0
+
+
+def member_zids(run_id: str, distributors: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """The Zenoh ids of every process run `run_id` may have: orchestrator, plant, router, one per distributor."""
+    return tuple(member_zid(run_id, r, r) for r in MEMBER_ROLES) + tuple(
+        member_zid(run_id, "node", d) for d in distributors)
+
+
+def observer_qos(members: tuple[str, ...]) -> list[dict]:
+    """Zenoh's qos/network rules: every put and delete sent drops under back-pressure, but toward members."""
+    puts = {"messages": ["put", "delete"], "flows": ["egress"]}
+    return [{"id": "dvf-observers-drop", **puts, "overwrite": {"congestion_control": "drop"}},
+            {"id": "dvf-members-block", "zids": list(members), **puts, "overwrite": {"congestion_control": "block"}}]
 
 
 def sending_inline(tc: TransportConfig) -> TransportConfig:
@@ -70,6 +105,15 @@ def zenoh_config(tc: TransportConfig) -> zenoh.Config:
             # Block until a router answers rather than failing at once (start order does not matter).
             conf.insert_json5("connect/timeout_ms", json.dumps(int(tc.connect_timeout_s * 1000)))
     conf.insert_json5("transport/link/tx/lease", json.dumps(int(tc.lease_ms)))
+    if tc.zid:
+        conf.insert_json5("id", json.dumps(tc.zid))
+    if tc.members:
+        # Zenoh applies the rules in order, so the members' rule wins on a member's link; a config file's
+        # own rules come after ours and so have the last word.
+        own = json.loads(conf.get_json("qos/network") or "[]")
+        conf.insert_json5("qos/network", json.dumps(observer_qos(tc.members) + own))
+        conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+                          json.dumps(OBSERVER_WAIT_BEFORE_DROP_US))
     return conf
 
 
@@ -111,10 +155,34 @@ def open_session(tc: TransportConfig) -> zenoh.Session:
         while not has_links(session):
             if time.monotonic() > deadline:
                 session.close()
+                listening = [ep for ep in tc.connect if answers(ep)]
+                if tc.zid and listening:  # zenoh refuses a second session with an id it is linked to already
+                    raise TransportError(f"the peers at {listening[0]} refuse this session's Zenoh id {tc.zid}: "
+                                         f"this process of the run runs already; stop it first, or start this "
+                                         f"one with another --run-id")
                 raise TransportError(f"no zenoh peer answered at {', '.join(tc.connect)} within "
                                      f"{tc.connect_timeout_s:g} s; start that process first or fix --connect")
             time.sleep(0.01)
     return session
+
+
+def answers(endpoint: str, timeout_s: float = 1.0) -> bool:
+    """Whether something accepts a connection at a tcp or unix-socket endpoint (a listener, zenoh or not)."""
+    path = unix_socket_path(endpoint)
+    if path is not None:
+        family, address = socket.AF_UNIX, str(path)
+    elif endpoint.startswith("tcp/"):
+        host, _, port = endpoint.removeprefix("tcp/").rpartition(":")
+        family, address = socket.AF_INET6 if ":" in host else socket.AF_INET, (host.strip("[]"), int(port or 0))
+    else:
+        return False
+    try:
+        with socket.socket(family, socket.SOCK_STREAM) as s:
+            s.settimeout(timeout_s)
+            s.connect(address)
+        return True
+    except (OSError, ValueError):
+        return False
 
 
 def has_links(session: zenoh.Session) -> bool:

@@ -14,7 +14,7 @@ from dvf.config import RunConfig
 from dvf.errors import RunError
 from dvf.lifecycle import BYE_AGAIN_S, DUPLICATE_GRACE_S, Role, serve
 from dvf.membership import Change
-from dvf.results import record, write_summary
+from dvf.results import Departures, record, write_summary
 from dvf.session import Service
 from dvf.ticks import Timeline
 from dvf.transport import TransportConfig
@@ -71,6 +71,7 @@ class Orchestrator(Role):
         self.costs = np.full(self.timeline.total, np.nan)
         self.taking_costs = False  # costs count from the start of the ticks to the stop
         self.held: list[tuple[int, list[str]]] = []
+        self.departures = Departures()  # what may make the result differ from a clean run's
         self.done = 0  # ticks whose cost is in, from tick 0 without a gap
         self.wall_s = 0.0
         # Exact recovery: the epoch of the last one (ms of the clock, so that a restarted orchestrator's is
@@ -118,6 +119,7 @@ class Orchestrator(Role):
         if m.event == "waiting":
             peers = m.data.get("missing")
             self.waiting[who] = [str(w)[:64] for w in peers[:8]] if isinstance(peers, list) else []
+        self._departure(who, m)
         if m.event == "bye":
             self.byes[who] = m.data
             if who == "plant/plant":  # the highest: a forged early bye cannot undo the real one
@@ -125,6 +127,17 @@ class Orchestrator(Role):
         # A sender's data never overrides the record's own fields.
         self.events.write(m.event, who=who, tick=m.tick,
                           **{k: v for k, v in m.data.items() if k not in ("time", "event", "who", "tick")})
+
+    def _departure(self, who: str, m: wire.Log) -> None:
+        """Note a node that went on without a neighbour, or a process that rejoined from its checkpoint."""
+        node, neighbour = who.removeprefix("node/"), m.data.get("neighbour")
+        if m.event == "neighbour-left" and who.startswith("node/") and neighbour in self.names:
+            self.departures.left(node, neighbour, m.tick)
+        elif m.event == "neighbour-joined" and who.startswith("node/") and neighbour in self.names:
+            first = m.data.get("first_tick")
+            self.departures.joined(node, neighbour, first if isinstance(first, int) else m.tick)
+        elif m.event == "restore" and self.taking_costs and not self.exact and who in self.need:
+            self.departures.restored(who, m.tick)
 
     def _on_ready(self, who: str, data: dict) -> None:
         digest = data.get("digest")
@@ -339,6 +352,8 @@ class Orchestrator(Role):
         path = write_summary(self.out, self.rc.experiment, [rec], wall, extra={
             "engine": "zenoh", "run_id": self.keys.run, "ticks_per_second": round(total / wall, 1) if wall else None,
             "nodes": nodes, "held_ticks": len(self.held), "bad_messages": bad,
+            "severed": self.departures.severed(total),
+            "may_differ_from_clean_run": self.departures.reasons(len(self.held), total),
             "tick_us": self.byes.get("plant/plant", {}).get("tick_us"),
             "cpu_seconds": {**{w: d.get("cpu_s") for w, d in self.byes.items()}, "orchestrator": cpu_seconds()},
             # The ticks' share of it (start-up taken off), the time from launch to ready, the peak memory.

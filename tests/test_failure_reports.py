@@ -80,3 +80,34 @@ def test_a_failed_child_ends_dvf_up_at_once_with_its_error_line(tmp_path):
     assert line and str(ckpt / "node-D0.ckpt") in line[0] and "delete or move it away" in line[0], p.stderr
     assert took < 60, f"took {took:.0f} s"
     assert not any(alive(r["pid"]) for r in read_pids(tmp_path / "out"))
+
+
+def test_the_summary_lists_what_may_make_a_result_differ_from_a_clean_runs(tmp_path):
+    """Neighbour spans from the nodes' own logs (a rejoin closes one, the run's end closes the rest), restarts under
+    continue, held ticks first; a forged neighbour name or a sender that is no node adds nothing."""
+    rc = run_config()
+    orch = Orchestrator(offline("orchestrator", "orchestrator", rc), rc, tmp_path, progress=False)
+    try:
+        orch.taking_costs = True
+
+        def log(who: str, tick: int, event: str, **data) -> None:
+            ident = who.split("/")[1]
+            orch._on_log(wire.Log(rc.run_id, tick, ident, event=event, data=data), f"dvf/{rc.run_id}/log/{who}")
+
+        log("node/D0", 100, "neighbour-left", neighbour="D1")
+        log("node/D0", 100, "neighbour-left", neighbour="D9")  # no such distributor: ignored
+        log("plant/plant", 100, "neighbour-left", neighbour="D1")  # not a node: ignored
+        log("node/D2", 120, "neighbour-left", neighbour="D1")
+        log("node/D0", 180, "neighbour-joined", neighbour="D1", first_tick=175)
+        log("node/D1", 150, "restore", checkpoint_tick=150)
+        assert orch.departures.severed(1000) == [
+            {"node": "D0", "neighbour": "D1", "from_tick": 100, "to_tick": 175},
+            {"node": "D2", "neighbour": "D1", "from_tick": 120, "to_tick": 1000}]
+        assert orch.departures.reasons(3, 1000) == [
+            "3 held ticks (a node's request missed its tick)",
+            "D0 went on without neighbour D1 from tick 100 to 175",
+            "D2 went on without neighbour D1 from tick 120 to 1000",
+            "node/D1 restarted from its checkpoint of tick 150 and rejoined (--recovery continue)"]
+        assert orch.departures.reasons(0, 1000)[0].startswith("D0 went on without")  # no held ticks: no such line
+    finally:
+        orch.events.close()

@@ -77,8 +77,45 @@ def test_kill_9_and_rejoin_a_node(tmp_path):
         held = [e for e in read_events(tmp_path) if e["event"] == "cost" and "D1" in e.get("held", [])]
         assert 0 < len(held) < 5000
         assert summary["nodes"]["D1"]["updates"] > 0
+        # The summary says why this result may differ from a run without the kill.
+        assert summary["held_ticks"] >= len(held)
+        assert {(s["node"], s["neighbour"]) for s in summary["severed"]} == {("D0", "D1"), ("D2", "D1")}
+        reasons = summary["may_differ_from_clean_run"]
+        assert reasons[0] == f"{summary['held_ticks']} held ticks (a node's request missed its tick)"
+        assert any(r.startswith("node/D1 restarted from its checkpoint of tick ") for r in reasons)
         print(f"loss detected in {detect_s * 1000:.1f} ms; rejoined {rejoin_s:.2f} s after the restart "
               f"(process start included); {len(held)} ticks held while D1 was away")
+
+
+@pytest.mark.timeout(240)
+def test_neighbours_cut_off_by_a_frozen_node_see_it_again_and_the_summary_says_for_which_ticks(tmp_path):
+    """A node frozen (SIGSTOP) for 3 s is a link that flaps for its neighbours: they go on without it, hear it
+    again once it thaws, and summary.json lists each span and the held ticks as causes the result may differ."""
+    with Run(tmp_path, "--grid", "B", "--algorithm", "dvf", "--learn-steps", "8000", "--eval-steps", "0") as run:
+        assert wait_until(lambda: last_tick(tmp_path) > 900, 90), "run did not get going"
+        victim = pid_of(tmp_path, "D1")["pid"]
+        os.kill(victim, signal.SIGSTOP)
+        try:
+            assert wait_until(lambda: len(logged(tmp_path, "neighbour-left", neighbour="D1")) == 2, 10)
+            t_gone = last_tick(tmp_path)
+            assert wait_until(lambda: last_tick(tmp_path) > t_gone + 100, 30), "the grid stalled without D1"
+        finally:
+            os.kill(victim, signal.SIGCONT)
+        assert wait_until(lambda: len(logged(tmp_path, "neighbour-joined", neighbour="D1")) == 2, 30), \
+            "D1's neighbours never heard it again"
+        assert run.up.wait(timeout=150) == 0
+    summary = read_summary(tmp_path)
+    spans = {(s["node"], s["neighbour"]): s for s in summary["severed"]}
+    assert set(spans) == {("D0", "D1"), ("D2", "D1")}
+    for (node, _), span in spans.items():
+        joined = logged(tmp_path, "neighbour-joined", who=f"node/{node}", neighbour="D1")[0]
+        left = logged(tmp_path, "neighbour-left", who=f"node/{node}", neighbour="D1")[0]
+        assert (span["from_tick"], span["to_tick"]) == (left["tick"], joined["first_tick"])
+        assert 900 < span["from_tick"] < span["to_tick"] < 8000
+    reasons = summary["may_differ_from_clean_run"]
+    assert reasons[0] == f"{summary['held_ticks']} held ticks (a node's request missed its tick)"
+    assert summary["held_ticks"] > 0
+    assert sum("went on without neighbour D1 from tick" in r for r in reasons) == 2
 
 
 @pytest.mark.timeout(240)

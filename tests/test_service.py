@@ -22,7 +22,6 @@ from tests.helpers import (
     flag_value,
     offline,
     pid_of,
-    read_events,
     read_summary,
     run_config,
     start_up,
@@ -163,22 +162,25 @@ def test_a_role_process_ends_even_with_a_non_daemon_thread_left(tmp_path):
 def test_a_second_instance_of_a_running_node_is_refused_and_the_run_is_unharmed(tmp_path, links):
     """On a whole grid, a second D0 started beside the running one refuses in one line; nothing mixes.
 
-    Over TCP the twin joins and sees its older self's token; over unix sockets it cannot even listen
-    on the socket its older self holds.
+    Over TCP the peers refuse the twin's session, which has its older self's Zenoh id (every process of
+    a run has its own, dvf/transport.py member_zid); over unix sockets it cannot even listen on the
+    socket its older self holds.
     """
-    # Long enough that the run outlasts the twin's start and its DUPLICATE_GRACE_S (else the real D0 ends first).
-    learn, evals = 8000, 500  # the twin is gone near tick 2000 here
+    # Long enough that the run outlasts the twin's start and its 3 s of asking to be linked (else the real D0
+    # ends first, and the twin finds no run at all).
+    learn, evals = 8000, 500  # the twin is gone near tick 4000 here
     up = start_up(tmp_path, "--grid", "B", "--learn-steps", str(learn), "--eval-steps", str(evals), "--links", links)
     try:
         assert started(tmp_path, tick=200)
-        twin = subprocess.run(pid_of(tmp_path, "D0")["argv"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        twin = subprocess.run([*pid_of(tmp_path, "D0")["argv"], "--connect-timeout", "3"], cwd=ROOT,
+                              capture_output=True, text=True, timeout=120)
         assert up.wait(timeout=180) == 0
     finally:
         stop_group(up)
     assert twin.returncode == 2, twin.stderr
     if links == "tcp":
-        assert "dvf node: error: node D0 already runs in run B-dvf-s0-t0" in twin.stderr
-        assert any(e["event"] == "duplicate" and e["who"] == "node/D0" for e in read_events(tmp_path))
+        assert "dvf node: error: the peers at tcp/127.0.0.1:" in twin.stderr
+        assert "this process of the run runs already; stop it first" in twin.stderr
     else:
         sock = flag_value(pid_of(tmp_path, "D0")["argv"], "--listen")
         assert f"dvf node: error: another process listens on {sock}: this process runs already" in twin.stderr

@@ -40,8 +40,9 @@ def _healthcheck(indent: str) -> list[str]:
             f"{indent}  start_period: 60s"]
 
 
-def _dvf_router_command() -> list[str]:
-    return ["dvf", "router", "--listen", "tcp/0.0.0.0:7447", "--health-file", HEALTH_FILE]
+def _dvf_router_command(*member_of: str) -> list[str]:
+    """`dvf router`'s command; `member_of` ("--run-id", R, "--grid", G) lets no observer slow run R."""
+    return ["dvf", "router", "--listen", "tcp/0.0.0.0:7447", "--health-file", HEALTH_FILE, *member_of]
 
 
 def compose_yaml(grid: str, algorithm: str = "dvf", learn_steps: int = 60000, eval_steps: int = 60000,
@@ -73,7 +74,7 @@ def compose_yaml(grid: str, algorithm: str = "dvf", learn_steps: int = 60000, ev
     ports = ["    ports:", f'      - "{ROUTER_PORT}"']
     if router == "dvf":
         out += ["  router:", "    <<: *dvf", "    restart: unless-stopped", *ports,
-                f"    command: {_argv(_dvf_router_command())}"]
+                f"    command: {_argv(_dvf_router_command('--run-id', run_id, '--grid', name))}"]
     else:
         out += ["  router:", f"    image: {ZENOHD_IMAGE}", "    init: true", "    restart: unless-stopped", *ports,
                 "    volumes:", "      - ./configs/zenoh/router.json5:/cfg/router.json5:ro",

@@ -26,6 +26,7 @@ POLL_S = 0.1  # s between looks at the children
 
 
 TOPOLOGIES = ("auto", "mesh", "router")
+SHOWN_REASONS = 5  # causes a result may differ by that dvf up prints (all are in summary.json)
 # How the processes of a local run link: unix-domain sockets (each process listens on its own socket
 # file) cost less in the kernel than TCP on loopback, so a run ticks faster on less CPU
 # (docs/performance.md). tcp: every process listens on 127.0.0.1.
@@ -90,7 +91,9 @@ def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str | N
         endpoint = endpoint or unix_endpoint(socks / f"{'router' if topology == 'router' else 'orchestrator'}.sock")
     endpoint = endpoint or free_tcp_endpoint()
     if topology == "router":
-        rows.append({"role": "router", "id": "router", "argv": [*py, "dvf", "router", "--listen", endpoint]})
+        # The router knows the run's members, so that an observer linked to it cannot slow the run.
+        run = ["--run-id", common[common.index("--run-id") + 1], "--grid", grid] if "--run-id" in common else []
+        rows.append({"role": "router", "id": "router", "argv": [*py, "dvf", "router", "--listen", endpoint, *run]})
     hub = ["--mode", "client", "--connect", endpoint] if topology == "router" else ["--listen", endpoint]
 
     def peer(name: str) -> list[str]:
@@ -318,6 +321,11 @@ def cmd_up(args: argparse.Namespace) -> int:
                            f"logs/, and continue it with dvf up --resume {args.out}") from None
         print(f"{run['grid']}/{run['algorithm']} trial {run['trial']}: eval avg cost {run['eval_avg_cost']}, "
               f"{summary.get('ticks_per_second')} ticks/s, cost_series_sha256 {run['cost_series_sha256'][:16]}...")
+        differ = summary.get("may_differ_from_clean_run") or []
+        for why in differ[:SHOWN_REASONS]:
+            print(f"  may differ from a run without faults: {why}")
+        if len(differ) > SHOWN_REASONS:
+            print(f"  ... and {len(differ) - SHOWN_REASONS} more causes in {path}")
     return code
 
 

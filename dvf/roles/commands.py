@@ -11,8 +11,10 @@ import sys
 from pathlib import Path
 
 from dvf import command
+from dvf.config import RunConfig
 from dvf.errors import UsageError
 from dvf.roles import flags
+from dvf.transport import TransportConfig
 from plant.grid import load_grid
 
 
@@ -20,7 +22,8 @@ def cmd_plant(args: argparse.Namespace) -> int:
     """The plant process of a distributed run."""
     from plant.service import main
 
-    return main(flags.transport_config(args), flags.run_config(args))
+    rc = flags.run_config(args)
+    return main(member_transport(args, rc, "plant", "plant"), rc)
 
 
 def cmd_node(args: argparse.Namespace) -> int:
@@ -32,7 +35,12 @@ def cmd_node(args: argparse.Namespace) -> int:
     g = load_grid(rc.grid_file)
     for name in names:
         g.node_index(name)
-    return main(flags.transport_config(args), rc, names)
+    return main(flags.member_transport(args, rc.run_id, g.distributors, "node", names[0]), rc, names)
+
+
+def member_transport(args: argparse.Namespace, rc: RunConfig, role: str, ident: str) -> TransportConfig:
+    """The transport config of the run's process `role/ident` (flags.member_transport with the run's grid)."""
+    return flags.member_transport(args, rc.run_id, load_grid(rc.grid_file).distributors, role, ident)
 
 
 def node_ids(arg: list[str]) -> list[str]:
@@ -47,7 +55,9 @@ def cmd_orchestrator(args: argparse.Namespace) -> int:
     """The orchestrator process of a distributed run."""
     from orchestrator.service import main
 
-    return main(flags.transport_config(args), flags.run_config(args), Path(args.out), progress=not args.quiet)
+    rc = flags.run_config(args)
+    return main(member_transport(args, rc, "orchestrator", "orchestrator"), rc, Path(args.out),
+                progress=not args.quiet)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -5,12 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 import textwrap
+from dataclasses import replace
 from pathlib import Path
 
 from dvf import wire
 from dvf.config import PAPER, ExperimentConfig, RunConfig, check_algorithm, load_experiment, start_timeout_s
 from dvf.errors import UsageError
-from dvf.transport import TransportConfig
+from dvf.transport import TransportConfig, member_zid, member_zids
 from plant.grid import load_grid
 
 GRID_HELP = "grid name (A, B, C, D) or path to a grid TOML"
@@ -217,3 +218,10 @@ def transport_config(args: argparse.Namespace) -> TransportConfig:
     return TransportConfig(mode=args.mode, listen=tuple(args.listen), connect=tuple(args.connect),
                            lease_ms=args.lease_ms, connect_timeout_s=args.connect_timeout,
                            config_file=args.zenoh_config, health_file=args.health_file)
+
+
+def member_transport(args: argparse.Namespace, run_id: str, distributors: tuple[str, ...], role: str,
+                     ident: str) -> TransportConfig:
+    """The transport config of process `role/ident` of a run: the transport flags, its member id, the members."""
+    return replace(transport_config(args), zid=member_zid(run_id, role, ident),
+                   members=member_zids(run_id, distributors))
