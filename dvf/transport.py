@@ -82,6 +82,23 @@ def observer_qos(members: tuple[str, ...]) -> list[dict]:
             {"id": "dvf-members-block", "zids": list(members), **puts, "overwrite": {"congestion_control": "block"}}]
 
 
+# Receiving workers of a process with a network link (TCP, TLS): zenoh closes a dead TCP link with SO_LINGER
+# 10 s, a close() that blocks the worker it runs on until the peer acknowledges or 10 s pass, and a link's
+# sending and receiving tasks may each run one. On one worker that stalls every other link of the process,
+# and its peers see it leave; with 2 a cut still stalled a grid, with 4 it ticked on (docs/faults.md#a-cut-link).
+# Unix-domain sockets close at once, so a local run keeps one worker.
+NETWORK_RX_WORKERS = 4
+
+
+def runtime_of(tc: TransportConfig) -> str | None:
+    """The $ZENOH_RUNTIME of tc: ours with NETWORK_RX_WORKERS when a link may cross a network, else as given."""
+    ours = tc.zenoh_runtime in (ONE_WORKER, ONE_THREAD)
+    local = all(unix_socket_path(ep) is not None for ep in tc.listen + tc.connect) and not tc.config_file
+    if not ours or local or tc.zenoh_runtime is None:
+        return tc.zenoh_runtime
+    return tc.zenoh_runtime.replace("(rx: (worker_threads: 1)", f"(rx: (worker_threads: {NETWORK_RX_WORKERS})")
+
+
 def sending_inline(tc: TransportConfig) -> TransportConfig:
     """`tc` sending on its receiving thread too (ONE_THREAD), for a process run inline; another runtime stays."""
     return replace(tc, zenoh_runtime=ONE_THREAD) if tc.zenoh_runtime == ONE_WORKER else tc
@@ -132,8 +149,9 @@ def unix_socket_path(endpoint: str) -> Path | None:
 
 def open_session(tc: TransportConfig) -> zenoh.Session:
     """Open a session; with connect endpoints, wait until one answers or raise TransportError."""
-    if tc.zenoh_runtime:  # read by zenoh when it first starts a runtime, so before the first session
-        os.environ.setdefault("ZENOH_RUNTIME", tc.zenoh_runtime)
+    runtime = runtime_of(tc)
+    if runtime:  # read by zenoh when it first starts a runtime, so before the first session
+        os.environ.setdefault("ZENOH_RUNTIME", runtime)
     sockets = {ep: path for ep in tc.listen if (path := unix_socket_path(ep)) is not None}
     for path in sockets.values():  # a socket's directory may be gone since pids.json was written (a reboot)
         path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)

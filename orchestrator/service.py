@@ -108,6 +108,11 @@ class Orchestrator(Role):
         self.events.write("join" if c.joined else "leave", role=c.role, id=c.ident, instance=c.instance)
         if c.joined and len(self.svc.members.live.get(c.who, ())) > 1:
             self.events.write("duplicate", who=c.who, instances=sorted(self.svc.members.live[c.who]))
+        if self.exact and self.taking_costs and c.joined and not c.new_instance and c.who in self.need:
+            # The same instance back after its lease ran out (a partition): Zenoh dropped what was queued on
+            # the links it closed and never sends it again, so every process replays from a common snapshot,
+            # as after a restart.
+            self.recovery_due = True
 
     def _on_log(self, m: wire.Log, key: str) -> None:
         who = "/".join(key.split("/")[-2:])

@@ -17,7 +17,7 @@ from dvf.cli import launcher
 from dvf.config import ExperimentConfig, RunConfig
 from dvf.results import cost_sha256
 from dvf.session import Service
-from dvf.transport import TransportConfig, free_tcp_endpoint, sending_inline
+from dvf.transport import ONE_THREAD, ONE_WORKER, TransportConfig, free_tcp_endpoint, runtime_of, sending_inline
 from node_agent.service import Node
 from orchestrator.service import Orchestrator
 from plant.grid import load_grid
@@ -354,6 +354,17 @@ def test_a_process_runs_zenoh_on_one_worker_and_a_sender_unless_told_otherwise()
     assert sending_inline(TransportConfig(zenoh_runtime=None)).zenoh_runtime is None
     assert {"acc", "net", "app"} <= session_threads(None, zenoh_runtime=None)  # zenoh's own default
     assert {"acc", "net", "app"} <= session_threads("(rx: (worker_threads: 2))")  # the user's setting decides
+
+
+def test_a_process_with_a_network_link_gets_a_second_receiving_worker():
+    """A TCP link's close can block its worker for 10 s (SO_LINGER): with a network link, two receiving workers."""
+    unix, tcp = "unixsock-stream//tmp/x/a.sock", "tcp/10.0.0.1:7447"
+    assert runtime_of(TransportConfig(listen=(unix,), connect=(unix,))) == ONE_WORKER
+    assert runtime_of(TransportConfig()) == ONE_WORKER
+    for tc in (TransportConfig(listen=(unix,), connect=(tcp,)), TransportConfig(config_file="tls.json5")):
+        assert runtime_of(tc) == ONE_WORKER.replace("worker_threads: 1", "worker_threads: 2")
+        assert runtime_of(sending_inline(tc)) == ONE_THREAD.replace("worker_threads: 1", "worker_threads: 2")
+    assert runtime_of(TransportConfig(connect=(tcp,), zenoh_runtime=None)) is None  # zenoh's own, as asked
 
 
 @pytest.mark.timeout(120)

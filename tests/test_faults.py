@@ -116,6 +116,8 @@ def test_neighbours_cut_off_by_a_frozen_node_see_it_again_and_the_summary_says_f
     assert reasons[0] == f"{summary['held_ticks']} held ticks (a node's request missed its tick)"
     assert summary["held_ticks"] > 0
     assert sum("went on without neighbour D1 from tick" in r for r in reasons) == 2
+    said = output_path(tmp_path).read_text()  # dvf up prints each cause after its result
+    assert f"  may differ from a run without faults: {reasons[0]}" in said
 
 
 @pytest.mark.timeout(240)

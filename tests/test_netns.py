@@ -7,13 +7,11 @@ to, so nothing touches the host's network and no traffic can leave the namespace
 On that network a node is killed with SIGKILL and restarted, and another node's link is cut
 (`ip link set ... down`) for a few seconds and restored.
 
-While the link is down the healthy processes stall too (zenoh 1.10 closes the dead peer's TCP
-socket with SO_LINGER 10 s, a blocking close() in its RX runtime threads, until the link is back
-or 10 s pass); the test prints how many ticks completed during the cut but does not assert it,
-nor that the plant held the cut-off node for any tick: when the stall lasts until the link is
-back, the node can be back before the plant ever goes on without it (0 ticks held in about 1 run
-in 3, with the plant inline and before it). It asserts that the node's loss is
-noticed, that it comes back, and that no tick of the run's last stretch goes on without it.
+While the link is down the healthy processes go on: zenoh 1.10 closes the dead peer's TCP socket with
+SO_LINGER 10 s, a close() that blocks the receiving worker it runs on until the link is back or 10 s pass,
+so every process with a network link runs NETWORK_RX_WORKERS workers (dvf/transport.py) and the others
+carry its remaining links. The test asserts that no healthy process is seen leaving during the cut and
+that the grid pauses for less than the cut; it prints how many ticks completed meanwhile.
 """
 
 from __future__ import annotations
@@ -273,7 +271,7 @@ def test_separate_hosts_kill_9_restart_and_link_cut(lab, tmp_path):
     assert any(e["event"] == "done" for e in evs)
     held_d1, held_d2 = _held(evs, "D1"), _held(evs, "D2")
     d2_events = [e for e in evs[after_leave:] if e.get("who") == "node/D2" and e["event"] != "cost"]
-    # How the healthy processes fared while D2 was cut off (reported, not asserted: see the module doc).
+    # How the healthy processes fared while D2 was cut off: on, without a pause as long as the cut.
     during = [e for e in evs[mark:] if e["time"] <= join2["time"]]
     stamps = [e["time"] for e in during if e["event"] == "cost"]
     all_held = sum(1 for e in during if e["event"] == "cost" and len(e.get("held", [])) == 4)
@@ -288,6 +286,8 @@ def test_separate_hosts_kill_9_restart_and_link_cut(lab, tmp_path):
           f"{gap:.2f} s, other processes seen leaving: {others or 'none'}")
     print(f"D2 after the cut: {[e['event'] for e in d2_events][:10]}")
     assert 0 < held_d1 < LEARN_STEPS and held_d2 < LEARN_STEPS
+    assert not others, f"healthy processes were seen leaving during D2's cut: {others}"
+    assert gap < CUT_S, f"the grid paused {gap:.2f} s during D2's {CUT_S:g} s cut"
     # Both back for good: the last stretch of the run holds neither (each would be held to the end if not).
     late = [e for e in evs if e["event"] == "cost" and e["tick"] >= LEARN_STEPS - 1000]
     assert late and not any({"D1", "D2"} & set(e.get("held", [])) for e in late), "a node did not take part again"

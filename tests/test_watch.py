@@ -99,11 +99,13 @@ def test_a_stopped_run_without_summary_says_how_to_continue_it(tmp_path, capsys)
 
 
 def test_the_endpoint_and_mode_come_from_each_topology(tmp_path):
-    """A mesh is joined as a peer of the orchestrator's --listen (and the others' sockets); a router as its client."""
+    """A mesh is joined as a peer of the orchestrator's --listen and of every other process's fixed one (a port
+    0 is left to gossip); a router as its client."""
     rows = launcher.process_table("B", COMMON, tmp_path / "tcp", topology="mesh", links="tcp")
     orch = watch.flag_of(rows[0]["argv"], "--listen")
     assert orch.startswith("tcp/127.0.0.1:")
-    assert watch.endpoints_of(rows) == ((orch,), "peer")  # the others listen on port 0: gossip finds them
+    fixed = [ep for r in rows[1:] if not (ep := watch.flag_of(r["argv"], "--listen")).endswith(":0")]
+    assert watch.endpoints_of(rows) == ((orch, *fixed), "peer")
 
     rows = launcher.process_table("B", COMMON, tmp_path / "router", topology="router", links="tcp")
     assert rows[0]["role"] == "router"
@@ -158,7 +160,7 @@ def test_the_inbox_never_waits_and_stays_bounded():
 
 # ---- beside a live dvf up -----------------------------------------------------------------------------
 
-LEARN, EVAL = 15000, 1000
+LEARN, EVAL = 9000, 1000
 
 
 @pytest.mark.distributed

@@ -62,6 +62,26 @@ def grid_groups(g: Grid, per_process: int) -> list[list[str]]:
     return node_groups(list(g.depth_first), per_process)
 
 
+def group_id(ds: list[str]) -> str:
+    """A node process's id: its distributor, or its first and last (`D0-D13`) for a group."""
+    return ds[0] if len(ds) == 1 else f"{ds[0]}-{ds[-1]}"
+
+
+def dials(g: Grid, groups: list[list[str]], k: int) -> list[str]:
+    """The processes node process k of a mesh connects to besides the orchestrator: the plant and earlier neighbours.
+
+    The earlier neighbours are the node processes before it in `groups` that hold a neighbour of one of its
+    distributors. Zenoh makes a link it learned by gossip once: should that link close (a lease lost under packet loss)
+    while both ends keep their other links, it is never made again, and two live neighbours would go on
+    without each other for the rest of the run. An endpoint a process connects to is dialled again when its
+    link closes, so every link a tick needs is one that one of its ends connects to (docs/distributed.md).
+    """
+    owner = {d: group_id(ds) for ds in groups for d in ds}
+    before = {owner[d] for ds in groups[:k] for d in ds}
+    near = {owner[g.distributors[j]] for d in groups[k] for j in g.neighbours[g.node_index(d)]}
+    return ["plant", *(group_id(ds) for ds in groups[:k] if group_id(ds) in near & before)]
+
+
 def socket_dir(out_dir: Path) -> Path:
     """Where a local run's unix sockets live: short (a socket's path must fit in 108 bytes) and fixed by out_dir.
 
@@ -95,21 +115,31 @@ def process_table(grid: str, common: list[str], out_dir: Path, endpoint: str | N
         run = ["--run-id", common[common.index("--run-id") + 1], "--grid", grid] if "--run-id" in common else []
         rows.append({"role": "router", "id": "router", "argv": [*py, "dvf", "router", "--listen", endpoint, *run]})
     hub = ["--mode", "client", "--connect", endpoint] if topology == "router" else ["--listen", endpoint]
+    groups = grid_groups(g, per_process)
+    # Where each peer listens, fixed before any starts, so that a node can connect to the plant and to its
+    # neighbours (dials) and a process restarted from pids.json listens where its peers look.
+    names = ["plant", *(f"node-{group_id(ds)}" for ds in groups)]
+    listen: dict[str, str] = {}
+    for n in names:
+        ep = unix_endpoint(socks / f"{n}.sock") if socks is not None else free_tcp_endpoint()
+        while ep in listen.values() or ep == endpoint:  # a port is free until it is taken: take each once
+            ep = free_tcp_endpoint()
+        listen[n] = ep
 
-    def peer(name: str) -> list[str]:
+    def peer(name: str, connect: list[str] = ()) -> list[str]:
         """A process's link flags: a router's client, or a peer of the hub listening on its own socket or port."""
         if topology == "router":
             return hub
-        return ["--connect", endpoint, "--listen", "tcp/127.0.0.1:0" if socks is None else
-                unix_endpoint(socks / f"{name}.sock")]
+        return [a for ep in (endpoint, *connect) for a in ("--connect", ep)] + ["--listen", listen[name]]
 
     rows += [{"role": "orchestrator", "id": "orchestrator",
               "argv": [*py, "orchestrator", *common, *hub, "--out", str(out_dir)]},
              {"role": "plant", "id": "plant", "argv": [*py, "plant", *common, *peer("plant")]}]
-    for ds in grid_groups(g, per_process):
-        ident = ds[0] if len(ds) == 1 else f"{ds[0]}-{ds[-1]}"
+    for k, ds in enumerate(groups):
+        ident = group_id(ds)
+        connect = [listen["plant" if d == "plant" else f"node-{d}"] for d in dials(g, groups, k)]
         rows.append({"role": "node", "id": ident, "argv": [*py, "node_agent", "--id", ",".join(ds), *common,
-                                                           *peer(f"node-{ident}")]})
+                                                           *peer(f"node-{ident}", connect)]})
     return rows
 
 
