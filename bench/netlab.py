@@ -372,6 +372,44 @@ class NetLab:
                    if "counter" in e)
 
 
+class Events:
+    """A run's events.jsonl, read incrementally: only new complete lines are parsed."""
+
+    def __init__(self, path: Path, poll_s: float = 0.05) -> None:
+        self.path, self.pos, self.all, self.last_tick, self.poll_s = path, 0, [], -1, poll_s
+
+    def poll(self) -> list[dict]:
+        """Every event so far (a line still being written is left for the next poll)."""
+        if self.path.exists():
+            with self.path.open("rb") as f:
+                f.seek(self.pos)
+                chunk = f.read()
+            end = chunk.rfind(b"\n") + 1
+            self.pos += end
+            for line in chunk[:end].splitlines():
+                if line.strip():
+                    e = json.loads(line)
+                    self.all.append(e)
+                    if e["event"] == "cost":
+                        self.last_tick = max(self.last_tick, e["tick"])
+        return self.all
+
+    def find(self, pred, after: int = 0) -> dict | None:
+        """The first event from index `after` matching pred, among those read so far and new ones."""
+        return next((e for e in self.poll()[after:] if pred(e)), None)
+
+    def wait(self, pred, timeout: float, after: int = 0, procs=()) -> dict | None:
+        """The first event from index `after` matching pred, polling until timeout or one of procs ends (None)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            e = self.find(pred, after)
+            if e is not None or time.monotonic() > deadline:
+                return e
+            if any(p.poll() is not None for p in procs):
+                return self.find(pred, after)
+            time.sleep(self.poll_s)
+
+
 def _raise_exit(signum, frame) -> None:  # noqa: ARG001 - a signal handler's signature
     raise SystemExit(128 + signum)
 

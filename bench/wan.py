@@ -30,7 +30,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.netlab import NetLab, available, stop_all  # noqa: E402 - after the path is set
+from bench.netlab import Events, NetLab, available, stop_all  # noqa: E402 - after the path is set
 from dvf.cli.launcher import dials  # noqa: E402
 from plant.grid import load_grid  # noqa: E402
 
@@ -113,29 +113,6 @@ def engine_sha(ticks: int, _cache: dict = {}) -> str:  # noqa: B006 - a cache ac
 def split(ticks: int) -> tuple[int, int]:
     """Learning and evaluation ticks of a run of `ticks`."""
     return ticks - ticks // 4, ticks // 4
-
-
-class Events:
-    """events.jsonl read incrementally."""
-
-    def __init__(self, path: Path) -> None:
-        self.path, self.pos, self.all, self.last_tick = path, 0, [], -1
-
-    def poll(self) -> list[dict]:
-        """Every event so far (a line still being written is left for the next poll)."""
-        if self.path.exists():
-            with self.path.open("rb") as f:
-                f.seek(self.pos)
-                chunk = f.read()
-            end = chunk.rfind(b"\n") + 1
-            self.pos += end
-            for line in chunk[:end].splitlines():
-                if line.strip():
-                    e = json.loads(line)
-                    self.all.append(e)
-                    if e["event"] == "cost":
-                        self.last_tick = max(self.last_tick, e["tick"])
-        return self.all
 
 
 def wait_for(cond, timeout: float, poll: float = 0.1) -> bool:

@@ -16,7 +16,6 @@ that the grid pauses for less than the cut; it prints how many ticks completed m
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import signal
@@ -26,6 +25,7 @@ from pathlib import Path
 
 import pytest
 
+from bench.netlab import Events
 from tests.helpers import DVF, POLL_S, ROOT, read_summary, wait_until
 
 pytestmark = pytest.mark.distributed
@@ -147,44 +147,6 @@ def farm(tmp_path):
     yield from _lab(tmp_path, FARM)
 
 
-class Events:
-    """events.jsonl read incrementally (only new complete lines are parsed)."""
-
-    def __init__(self, path: Path) -> None:
-        self.path, self.pos, self.all = path, 0, []
-        self.last_tick = -1
-
-    def poll(self) -> list[dict]:
-        if self.path.exists():
-            with self.path.open("rb") as f:
-                f.seek(self.pos)
-                chunk = f.read()
-            end = chunk.rfind(b"\n") + 1
-            self.pos += end
-            for line in chunk[:end].splitlines():
-                if line.strip():
-                    e = json.loads(line)
-                    self.all.append(e)
-                    if e["event"] == "cost":
-                        self.last_tick = max(self.last_tick, e["tick"])
-        return self.all
-
-    def find(self, pred, after: int = 0) -> dict | None:
-        return next((e for e in self.poll()[after:] if pred(e)), None)
-
-    def wait(self, pred, timeout: float, after: int = 0, procs=()) -> dict | None:
-        """The first event from index `after` matching pred, polling until timeout (None if none)."""
-        deadline = time.monotonic() + timeout
-        while True:
-            e = self.find(pred, after)
-            if e is not None or time.monotonic() > deadline:
-                return e
-            dead = [p for p in procs if p.poll() is not None]
-            if dead:
-                return self.find(pred, after)
-            time.sleep(POLL_S)
-
-
 def _is(event: str, **fields):
     return lambda e: e["event"] == event and all(e.get(k) == v for k, v in fields.items())
 
@@ -212,7 +174,7 @@ def test_separate_hosts_kill_9_restart_and_link_cut(lab, tmp_path):
     lab.start("plant", ["plant", *run, *peer("plant")], "plant")
     node_argv = {d: ["node", "--id", d, *run, *peer(d)] for d in ("D0", "D1", "D2", "D3")}
     nodes = {d: lab.start(d, argv, d) for d, argv in node_argv.items()}
-    ev = Events(out / "events.jsonl")
+    ev = Events(out / "events.jsonl", POLL_S)
     ckpt = tmp_path / "checkpoints" / "node-D1.ckpt"
 
     def ticks_past(n: int, timeout: float) -> bool:
@@ -318,7 +280,7 @@ def test_four_hosts_of_sixteen_distributors_as_clients_of_a_router(farm, tmp_pat
     farm.start("ctl", ["plant", *run, *client], "plant")
     for k, d in enumerate(g.distributors):
         farm.start(f"h{k // 16 + 1}", ["node", "--id", d, *run, *client], d)
-    ev = Events(out / "events.jsonl")
+    ev = Events(out / "events.jsonl", POLL_S)
     first = ev.wait(_is("cost"), 240, procs=[orch])
     assert first is not None, _tail(tmp_path)
     started_s = time.monotonic() - t0
