@@ -1,3 +1,3 @@
 """dvf: Distributed Value Functions (Schneider et al., ICML 1999) over Eclipse Zenoh."""
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"

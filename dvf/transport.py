@@ -162,7 +162,10 @@ def open_session(tc: TransportConfig) -> zenoh.Session:
     except Exception as e:  # noqa: BLE001 - zenoh raises ZError
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         held = [ep for ep, path in sockets.items() if "Unable to acquire lock" in msg and str(path) in msg]
-        if held:  # zenoh locks a socket file for as long as its listener lives (a stale one is taken over)
+        held += [ep for ep in tc.listen if ep.startswith("tcp/") and "Address already in use" in msg and ep in msg]
+        # zenoh locks a socket file for as long as its listener lives (a stale one is taken over); a TCP port
+        # stays bound as long as its listener lives
+        if held:
             raise TransportError(f"another process listens on {held[0]}: this process runs already (stop it "
                                  f"first), or give this one another --listen") from None
         raise TransportError(f"cannot open a zenoh session ({msg}); check --listen/--connect "

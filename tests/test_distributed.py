@@ -17,7 +17,15 @@ from dvf.cli import launcher
 from dvf.config import ExperimentConfig, RunConfig
 from dvf.results import cost_sha256
 from dvf.session import Service
-from dvf.transport import ONE_THREAD, ONE_WORKER, TransportConfig, free_tcp_endpoint, runtime_of, sending_inline
+from dvf.transport import (
+    NETWORK_RX_WORKERS,
+    ONE_THREAD,
+    ONE_WORKER,
+    TransportConfig,
+    free_tcp_endpoint,
+    runtime_of,
+    sending_inline,
+)
 from node_agent.service import Node
 from orchestrator.service import Orchestrator
 from plant.grid import load_grid
@@ -362,8 +370,9 @@ def test_a_process_with_a_network_link_gets_a_second_receiving_worker():
     assert runtime_of(TransportConfig(listen=(unix,), connect=(unix,))) == ONE_WORKER
     assert runtime_of(TransportConfig()) == ONE_WORKER
     for tc in (TransportConfig(listen=(unix,), connect=(tcp,)), TransportConfig(config_file="tls.json5")):
-        assert runtime_of(tc) == ONE_WORKER.replace("worker_threads: 1", "worker_threads: 2")
-        assert runtime_of(sending_inline(tc)) == ONE_THREAD.replace("worker_threads: 1", "worker_threads: 2")
+        wider = f"worker_threads: {NETWORK_RX_WORKERS}"
+        assert runtime_of(tc) == ONE_WORKER.replace("worker_threads: 1", wider)
+        assert runtime_of(sending_inline(tc)) == ONE_THREAD.replace("worker_threads: 1", wider)
     assert runtime_of(TransportConfig(connect=(tcp,), zenoh_runtime=None)) is None  # zenoh's own, as asked
 
 

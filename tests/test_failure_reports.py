@@ -46,7 +46,9 @@ def test_dvf_up_says_which_missing_process_runs_unlinked_and_what_the_others_wai
               "--start-timeout", "8", "--checkpoint-dir", str(tmp_path / "checkpoints")]
     rows = launcher.process_table("B", common, tmp_path, free_tcp_endpoint())
     d3 = next(r for r in rows if r["id"] == "D3")
-    d3["argv"][d3["argv"].index("--connect") + 1] = free_tcp_endpoint()  # nobody listens there
+    for k, flag in enumerate(d3["argv"]):  # the orchestrator's, the plant's and D2's: nobody listens there
+        if flag == "--connect":
+            d3["argv"][k + 1] = free_tcp_endpoint()
     old = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
     try:
         code = launcher._launch(rows, tmp_path)

@@ -15,6 +15,7 @@ from dvf.config import RunConfig
 from dvf.errors import RunError
 from dvf.lifecycle import Role
 from dvf.session import Service
+from dvf.transport import free_tcp_endpoint
 from orchestrator.service import Orchestrator
 from tests.helpers import (
     ROOT,
@@ -158,32 +159,35 @@ def test_a_role_process_ends_even_with_a_non_daemon_thread_left(tmp_path):
 
 @pytest.mark.distributed
 @pytest.mark.timeout(240)
-@pytest.mark.parametrize("links", ["tcp", "unix"])
-def test_a_second_instance_of_a_running_node_is_refused_and_the_run_is_unharmed(tmp_path, links):
+@pytest.mark.parametrize("where", ["own", "elsewhere"])
+def test_a_second_instance_of_a_running_node_is_refused_and_the_run_is_unharmed(tmp_path, where):
     """On a whole grid, a second D0 started beside the running one refuses in one line; nothing mixes.
 
-    Over TCP the peers refuse the twin's session, which has its older self's Zenoh id (every process of
-    a run has its own, dvf/transport.py member_zid); over unix sockets it cannot even listen on the
-    socket its older self holds.
+    With its older self's command line it cannot even listen on the socket its older self holds; told to
+    listen elsewhere, it is refused by the peers, since its session has its older self's Zenoh id (every
+    process of a run has its own, dvf/transport.py member_zid).
     """
     # Long enough that the run outlasts the twin's start and its 3 s of asking to be linked (else the real D0
     # ends first, and the twin finds no run at all).
     learn, evals = 8000, 500  # the twin is gone near tick 4000 here
-    up = start_up(tmp_path, "--grid", "B", "--learn-steps", str(learn), "--eval-steps", str(evals), "--links", links)
+    up = start_up(tmp_path, "--grid", "B", "--learn-steps", str(learn), "--eval-steps", str(evals), "--links", "tcp")
     try:
         assert started(tmp_path, tick=200)
-        twin = subprocess.run([*pid_of(tmp_path, "D0")["argv"], "--connect-timeout", "3"], cwd=ROOT,
-                              capture_output=True, text=True, timeout=120)
+        argv = [*pid_of(tmp_path, "D0")["argv"], "--connect-timeout", "3"]
+        if where == "elsewhere":
+            argv[argv.index("--listen") + 1] = free_tcp_endpoint()
+        twin = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert up.wait(timeout=180) == 0
     finally:
         stop_group(up)
     assert twin.returncode == 2, twin.stderr
-    if links == "tcp":
-        assert "dvf node: error: the peers at tcp/127.0.0.1:" in twin.stderr
-        assert "this process of the run runs already; stop it first" in twin.stderr
+    if where == "own":
+        listen = flag_value(pid_of(tmp_path, "D0")["argv"], "--listen")
+        assert f"dvf node: error: another process listens on {listen}: this process runs already" in twin.stderr
     else:
-        sock = flag_value(pid_of(tmp_path, "D0")["argv"], "--listen")
-        assert f"dvf node: error: another process listens on {sock}: this process runs already" in twin.stderr
+        assert "dvf node: error: the peers at tcp/127.0.0.1:" in twin.stderr
+        assert "refuse this session's Zenoh id" in twin.stderr
+        assert "this process of the run runs already; stop it first" in twin.stderr
     assert len(twin.stderr.strip().splitlines()) == 1
     summary = read_summary(tmp_path)
     assert summary["runs"][0]["cost_series_sha256"] == engine_sha256("B", "dvf", steps_cfg(learn, evals))

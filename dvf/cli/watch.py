@@ -1,34 +1,47 @@
-"""`dvf watch`: a live terminal view of a running grid, found by its output directory or joined from any host.
+"""`dvf watch`: a live view of a running grid, in the terminal or (--web) in the browser.
+
+The run is found by its output directory or joined from any host; with --web a run that has ended is
+replayed from its files.
 
 It only subscribes: it declares no token and publishes nothing, and what Zenoh's threads hand it is
-stored without waiting and in bounded space (Latest), so a slow terminal never holds the run up.
+stored without waiting and in bounded space (Latest), so a slow terminal or page never holds the run up.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import collections
+import contextlib
 import json
 import os
 import queue
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import numpy as np
+
 from dvf import wire
 from dvf.cli.launcher import is_pids_table
-from dvf.errors import UsageError
+from dvf.config import ProtocolConfig
+from dvf.errors import DvfError, UsageError
 from dvf.roles import flags
 from dvf.session import Item, Service
 from dvf.signals import Stop, install_signal_handlers
 from dvf.transport import TransportConfig, TransportError, unix_socket_path
+from dvf.web.replay import EventsFile, final_figures, finite, run_event
+from dvf.web.state import Model
+from plant.grid import Grid, load_grid
 
 DEFAULT_RUN_DIR = "runs/up"  # dvf up's default --out
 RENDER_S = 0.5  # s between two redraws (and two looks at the run's processes)
 COSTS_KEPT = 4000  # cost messages (each of one or more ticks) kept between two looks; older ones dropped
 LOGS_KEPT = 256  # log messages kept between two looks
 START_POLL_S = 0.05  # s between looks for the socket of a run still starting
+WEB_PORT = 8765  # --web's default port
 
 
 class Latest:
@@ -328,10 +341,303 @@ def main(tc: TransportConfig, run: str, seconds: float | None = None, target: Ta
     return 0
 
 
+# ---- the browser view (--web) -----------------------------------------------------------------------
+# dvf.web holds the page's model and server (the server library is imported there, and only in --web mode);
+# here, what only this layer may know: the grid and its drawing, the run's files and processes, the wire.
+
+# The per-tick keys of each node (obs, nb, req and a group's obss, reqs) reach a page at most this often: Zenoh
+# drops the rest on the way in (downsampling), before they cost this process a Python callback each. A page
+# shows the latest value a few times a second; every cost still comes in (the chart wants each tick).
+SAMPLE_HZ = 8.0
+ORACLE_RESTARTS = 200  # dvf oracle's default: the page shows the bound dvf oracle prints
+SYMBOL_SHARE = 0.3  # a symbol's radius as a share of the shortest distance between two buses: none overlap
+
+
+def grid_xy(grid: Grid) -> np.ndarray:
+    """(buses, 2) where `dvf table`'s grid_X.png draws each bus: the file's positions, else the tree layout.
+
+    The same choice as report.grid_figure's, from the same functions (tests/test_web.py holds them equal).
+    """
+    from dvf.cli.report import _clear_leaves
+    from plant.generate import grid_layout
+
+    names = grid.bus_names
+    if all(n in grid.positions for n in names):
+        return np.array([grid.positions[n] for n in names], dtype=float)
+    pos = grid_layout(grid)
+    return _clear_leaves(grid, np.array([pos[n] for n in names], dtype=float))
+
+
+def scene_of(grid: Grid, run: str, algorithm: str, learn: int, evals: int) -> dict:
+    """The page's fixed part: every bus where grid_X.png has it, every line, each distributor's table size."""
+    from dvf.cli.report import _grid_title
+
+    xy = grid_xy(grid)
+    names, nd, nu = grid.bus_names, grid.n_dist, grid.n_unknown
+    gaps = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
+    np.fill_diagonal(gaps, np.inf)
+    lines = [{"id": int(lid), "a": names[a], "b": names[b], "kind": "D" if b < nd else "C" if b < nu else "P"}
+             for lid, a, b in zip(grid.line_ids, grid.line_a.tolist(), grid.line_b.tolist(), strict=True)]
+    nodes = []
+    for i, name in enumerate(names):
+        node = {"id": name, "x": round(float(xy[i, 0]), 6), "y": round(float(xy[i, 1]), 6)}
+        if i < nd:
+            node |= {"kind": "D", "states": int(grid.n_states[i]), "actions": int(grid.n_actions[i]),
+                     "lines": sorted(ln["id"] for ln in lines if name in (ln["a"], ln["b"]))}
+        elif i < nu:
+            node |= {"kind": "C", "v_des": float(grid.city_v_des_volt[i - nd])}
+        else:
+            node |= {"kind": "P", "volt": float(grid.provider_volt[i - nu])}
+        nodes.append(node)
+    return {"run": run, "grid": grid.name, "title": _grid_title(grid), "algorithm": algorithm,
+            "learn_steps": learn, "eval_steps": evals, "n_levels": grid.physics.n_levels,
+            "r": round(SYMBOL_SHARE * float(gaps.min()) if len(names) > 1 else 0.3, 4), "nodes": nodes,
+            "lines": lines}
+
+
+def _orchestrator_argv(target: Target) -> list[str]:
+    return next((r["argv"] for r in target.rows if r["role"] == "orchestrator"), [])
+
+
+def web_grid(args: argparse.Namespace, target: Target) -> Grid:
+    """The run's grid: --grid, else the orchestrator's, events.jsonl's or the run id's; UsageError if none loads.
+
+    A relative path in the orchestrator's command line is also tried from its working directory.
+    """
+    info = run_event(target.run_dir) if target.run_dir is not None else None
+    tries = [args.grid] if args.grid else [flag_of(_orchestrator_argv(target), "--grid"),
+                                           (info or {}).get("grid"), target.run.split("-")[0]]
+    orch = next((r for r in target.rows if r["role"] == "orchestrator"), None)
+    for name in [t for t in tries if isinstance(t, str) and t]:
+        where = [name]
+        if orch is not None and running(orch) and not Path(name).is_absolute():
+            where.append(f"/proc/{orch['pid']}/cwd/{name}")
+        for w in where:
+            try:
+                return load_grid(w)
+            except DvfError:
+                if args.grid:
+                    raise
+    raise UsageError(f"run {target.run}: cannot tell its grid ({', '.join(str(t) for t in tries if t)} do not "
+                     f"load from here); give --grid, the name or file dvf up was given")
+
+
+def run_length(args: argparse.Namespace, target: Target) -> tuple[str, int, int]:
+    """(algorithm, learning ticks, evaluation ticks): flags, else events.jsonl, else pids.json, else defaults."""
+    info = (run_event(target.run_dir) if target.run_dir is not None else None) or {}
+    argv = _orchestrator_argv(target)
+    default = ProtocolConfig()
+
+    def pick(flag: str, field: str, fallback):
+        given = getattr(args, field, None)
+        value = given if given is not None else info.get(field)
+        value = value if value is not None else flag_of(argv, flag)
+        return fallback if value is None else value
+
+    algorithm = str(pick("--algorithm", "algorithm", target.run.split("-")[1] if "-" in target.run else "dvf"))
+    return algorithm, int(pick("--learn-steps", "learn_steps", default.learn_steps)), int(
+        pick("--eval-steps", "eval_steps", default.eval_steps))
+
+
+def sampled(tc: TransportConfig, keys: wire.Keys, nodes: list[str], groups: list[str]) -> TransportConfig:
+    """`tc` with Zenoh's ingress downsampling of the nodes' and groups' per-tick keys to SAMPLE_HZ each.
+
+    The rules go in a config file of their own, beside what --zenoh-config has (read as JSON, which is what
+    dvf acl writes); one that is not plain JSON (JSON5 with comments) is used as it is, without them.
+    """
+    rules = [{"key_expr": k, "freq": SAMPLE_HZ} for n in nodes for k in (keys.obs(n), keys.nb(n), keys.req(n))]
+    rules += [{"key_expr": k, "freq": SAMPLE_HZ} for g in groups for k in (keys.obss(g), keys.reqs(g))]
+    doc: dict = {}
+    if tc.config_file:
+        try:
+            doc = json.loads(Path(tc.config_file).read_text())
+        except (OSError, ValueError):
+            return tc
+    doc["downsampling"] = [*doc.get("downsampling", []),
+                           {"id": "dvf-watch", "flows": ["ingress"], "messages": ["put"], "rules": rules}]
+    fd, path = tempfile.mkstemp(prefix="dvf-watch-", suffix=".json5")
+    with os.fdopen(fd, "w") as f:
+        json.dump(doc, f)
+    return replace(tc, config_file=path)
+
+
+class WebFeed:
+    """A live page's side of the run: the wire, stored by Latest without waiting, fed to the model each flush."""
+
+    def __init__(self, model: Model, tc: TransportConfig, target: Target, events: EventsFile | None) -> None:
+        self.model, self.tc, self.target, self.events = model, tc, target, events
+        self.inbox = Latest()
+        self.svc: Service | None = None
+
+    def route(self, svc: Service) -> None:
+        """Subscribe to what the page shows: values, requests, observations, costs, events, tokens, the end."""
+        m, keys = self.model, wire.Keys(self.target.run)
+        svc.route(keys.cost, wire.Cost, "plant", lambda c, k: m.on_costs(c.tick, c.costs, c.held))
+        svc.route(keys.nb("*"), wire.Neighbour, "@key", lambda v, k: m.on_value(v.sender, v.tick, v.value, v.reward))
+        svc.route(keys.req("*"), wire.Request, "@key", lambda r, k: m.on_request(r.sender, r.tick, r.requests))
+        svc.route(keys.reqs("*"), wire.Requests, "@key",
+                  lambda g, k: [m.on_request(r.sender, r.tick, r.requests) for r in g.entries()])
+        svc.route(keys.obs("*"), wire.Obs, "plant",
+                  lambda o, k: m.on_obs(k.rsplit("/", 1)[-1], o.tick, o.v_own_volt, o.lines))
+        svc.route(keys.obss("*"), wire.Observations, "plant",
+                  lambda g, k: [m.on_obs(n, o.tick, o.v_own_volt, o.lines) for n, o in g.entries()])
+        svc.route(keys.log_all, wire.Log, "@key",
+                  lambda e, k: m.on_log("/".join(k.split("/")[-2:]), e.event, e.tick, e.data))
+        svc.route(keys.ctl, wire.Control, "orchestrator", self._on_control)
+        svc.watch_members(lambda c: m.on_member(c.who, not c.gone, c.instance, c.new_instance))
+
+    def _on_control(self, c: wire.Control, key: str) -> None:
+        if c.cmd == "stop" and not c.expected and not self.target.rows:  # the end of a run with no files here
+            self.model.finish(None)
+
+    def drain(self) -> None:
+        """Before each flush: hand what came in to the model; messages that break the contract become events."""
+        svc = self.svc
+        if svc is None:
+            return
+        svc.beat()
+        before, keys = collections.Counter(svc.bad), collections.Counter()
+        for item in self.inbox.drain():
+            n = svc.bad.total()
+            svc.dispatch(item)
+            if svc.bad.total() != n:
+                keys[item.key.removeprefix(f"dvf/{self.target.run}/")] += 1
+        if keys:
+            why = ", ".join(f"{r} {k}" for r, k in sorted((svc.bad - before).items()))
+            for key, k in sorted(keys.items()):
+                self.model.event("bad", key, None, f"{k} dropped by this watcher ({why})")
+
+    async def run(self, stop: asyncio.Event) -> None:
+        """Join the run, follow it until it ends (its processes are gone) or the server stops, then leave."""
+        loop, target = asyncio.get_running_loop(), self.target
+        if target.rows:
+            await loop.run_in_executor(None, wait_for_socket, target, self.tc.connect_timeout_s)
+        tc = sampled(self.tc, wire.Keys(target.run), self.model.dists,
+                     [r["id"] for r in target.rows if r["role"] == "node" and "-" in r["id"]])
+        svc = Service(tc, target.run, "watch", "watch", inbox=self.inbox)  # type: ignore[arg-type]
+        try:
+            await loop.run_in_executor(None, svc.__enter__)
+        except TransportError:
+            if not (target.rows and not still_running(target)):
+                raise
+            return await self._ended(loop)  # it ended while this watcher was joining it
+        finally:
+            if tc.config_file != self.tc.config_file:  # zenoh has read it by now
+                os.unlink(tc.config_file)
+        try:
+            self.route(svc)
+            self.svc, self.model.status = svc, "live"
+            while not stop.is_set() and self.model.status == "live":
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(stop.wait(), 1.0)
+                if self.events is not None:  # costs and events this watcher missed on the wire
+                    self.events.feed(self.model, await loop.run_in_executor(None, self.events.read))
+                if target.rows and not still_running(target):
+                    break
+        finally:
+            self.svc = None
+            await loop.run_in_executor(None, svc.__exit__, None, None, None)
+        if target.rows and not still_running(target):
+            await self._ended(loop)
+
+    async def _ended(self, loop: asyncio.AbstractEventLoop) -> None:
+        if self.events is not None:
+            self.events.feed(self.model, await loop.run_in_executor(None, self.events.read))
+        final = final_figures(self.target.run_dir)
+        if final is None:
+            self.model.note = (f"stopped or failed: no summary.json; continue it with dvf up --resume "
+                               f"{self.target.run_dir}")
+        self.model.finish(final)
+
+
+# The oracle's child lowers its own priority before it runs dvf oracle (a preexec_fn is unsafe beside threads):
+# CPU only when nothing else wants it (SCHED_IDLE; else nice 19).
+IDLE_THEN_DVF = ("import os, runpy, sys\n"
+                 "try:\n    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))\n"
+                 "except (AttributeError, OSError):\n    os.nice(19)\n"
+                 "sys.argv = ['dvf', *sys.argv[1:]]\nrunpy.run_module('dvf', run_name='__main__')\n")
+
+
+def oracle_task(model: Model, grid_file: str):
+    """A task: the grid's `dvf oracle` bound into the model, from a child at the lowest priority.
+
+    A big grid's search takes a minute of CPU, which must not be taken from the run; the child is killed
+    if the server stops first.
+    """
+    async def run(stop: asyncio.Event) -> None:
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-c", IDLE_THEN_DVF, "oracle", "--grid", grid_file, "--restarts", str(ORACLE_RESTARTS),
+            "--json", stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL)
+        result, stopped = asyncio.ensure_future(proc.communicate()), asyncio.ensure_future(stop.wait())
+        await asyncio.wait({result, stopped}, return_when=asyncio.FIRST_COMPLETED)
+        stopped.cancel()
+        if not result.done():
+            proc.kill()
+            await result
+            return
+        try:
+            found = json.loads(result.result()[0])
+            model.oracle = {"best_cost": finite(float(found["best_cost"])), "method": str(found["method"])}
+        except (ValueError, KeyError, TypeError):
+            model.oracle = {"best_cost": None, "method": "dvf oracle failed"}
+    return run
+
+
+def web_target(args: argparse.Namespace) -> Target:
+    """What to show: a run found as for the terminal, or a finished run's directory without pids.json.
+
+    (A run directory copied from a compose volume, say: its events.jsonl names the run.)
+    """
+    run_dir = Path(args.run_dir) if args.run_dir is not None else None if args.connect else Path(DEFAULT_RUN_DIR)
+    if run_dir is not None and not args.connect and not (run_dir / "pids.json").exists():
+        info = run_event(run_dir)
+        if info is not None:
+            return Target(flags.check_run_id(args.run_id or str(info.get("run"))), (), "client", run_dir)
+    return target_of(args)
+
+
+def cmd_web(args: argparse.Namespace) -> int:
+    """`dvf watch --web`: serve the live view of a run (or the replay of one that has ended) until stopped."""
+    try:
+        from dvf.web import server
+    except ImportError as e:
+        raise UsageError(f"dvf watch --web needs the web extra ({e.name} is missing): pip install 'dvf[web]'") from None
+    target = web_target(args)
+    live = not (target.run_dir is not None and (not target.rows or not still_running(target)))
+    grid = web_grid(args, target)
+    model = Model(scene_of(grid, target.run, *run_length(args, target)), "connecting" if live else "replay")
+    events = EventsFile(target.run_dir / "events.jsonl") if target.run_dir is not None else None
+    if events is not None:
+        events.read_into(model)  # the run so far: the chart starts at tick 0
+    tasks = [oracle_task(model, str(grid.source))]
+    before = None
+    if live:
+        tc = replace(flags.transport_config(args), mode=target.mode, connect=target.connect)
+        feed = WebFeed(model, tc, target, events)
+        tasks.append(feed.run)
+        before = feed.drain
+    else:
+        model.finish(final_figures(target.run_dir), "replay")
+    try:
+        sock = server.listen(args.port)
+    except OSError as e:
+        raise UsageError(f"--port {args.port}: cannot listen on 127.0.0.1:{args.port} ({e.strerror}); give "
+                         f"another --port (0: any free one)") from None
+    what = "live view" if live else "replay"
+
+    def started(url: str) -> None:
+        print(f"dvf watch: the {what} of run {target.run} at {url} (Ctrl-C to stop)", flush=True)
+
+    server.serve(server.Server(model, before), sock, tuple(tasks), args.seconds, started)
+    return 0
+
+
 def cmd_watch(args: argparse.Namespace) -> int:
     """A live view of a running grid; subscribes only."""
     if args.seconds is not None and not args.seconds > 0:
         raise UsageError(f"--seconds {args.seconds:g}: give a positive number of seconds")
+    if args.web:
+        return cmd_web(args)
     target = target_of(args)
     tc = replace(flags.transport_config(args), mode=target.mode, connect=target.connect)
     return main(tc, target.run, args.seconds, target)
@@ -340,18 +646,35 @@ def cmd_watch(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add `dvf watch`."""
     p = flags.add_command(
-        sub, "watch", "a live terminal view of a running grid (subscribes only)",
+        sub, "watch", "a live view of a running grid, in the terminal or the browser (subscribes only)",
         "A live view of one distributed run, redrawn twice a second: its tick, ticks per second and cost, "
         "each process and whether it is up, and each node's latest value. Give the run's output directory "
         f"(dvf up's --out, default {DEFAULT_RUN_DIR}): the endpoint to join and the run id come from its "
         "pids.json, over unix sockets or TCP, and a run that has ended prints its result in one line instead. "
-        "For a run on other hosts give --connect and --run-id. It only subscribes: it publishes nothing, "
-        "holds no place in the run, and a slow terminal never holds the run up.",
-        [f"dvf watch {DEFAULT_RUN_DIR} --seconds 10", "dvf watch --connect tcp/10.0.0.5:7447 --run-id B-dvf-s0-t0"])
+        "For a run on other hosts give --connect and --run-id. With --web it serves the view as a page at "
+        "http://127.0.0.1:PORT/ instead (needs the web extra): the grid drawn as dvf table draws it, each "
+        "distributor up, holding or away, lines by resistor level, cities by voltage shortfall, the progress, "
+        "the cost per tick beside the oracle's bound, and the events; a run that has ended is replayed from "
+        "its events.jsonl and summary.json. It only subscribes: it publishes nothing, holds no place in the "
+        "run, and a slow terminal or browser never holds the run up.",
+        [f"dvf watch {DEFAULT_RUN_DIR} --web --port 8765",
+         "dvf watch --connect tcp/10.0.0.5:7447 --run-id B-dvf-s0-t0 --web --grid B"])
     p.add_argument("run_dir", nargs="?", metavar="RUN_DIR",
                    help=f"the output directory of a dvf up run (default {DEFAULT_RUN_DIR} when no --connect is "
                         f"given); its pids.json also decides --mode and --connect")
     p.add_argument("--run-id", dest="run_id", help="the run to watch, e.g. B-dvf-s0-t0 (default: from RUN_DIR)")
-    p.add_argument("--seconds", type=float, help="stop after this many seconds (default: until Ctrl-C or the run ends)")
+    p.add_argument("--seconds", type=float, help="stop after this many seconds (default: until Ctrl-C or the run "
+                                                 "ends; with --web, until Ctrl-C or SIGTERM)")
+    web = p.add_argument_group("the browser view (--web)")
+    web.add_argument("--web", action="store_true",
+                     help="serve the view as a page at http://127.0.0.1:PORT/ (a run that has ended: its replay)")
+    web.add_argument("--port", type=int, default=WEB_PORT,
+                     help=f"the page's TCP port on 127.0.0.1 (default {WEB_PORT}; 0: any free one, printed)")
+    web.add_argument("--grid", help="the run's grid, name or file, for the drawing (default: from RUN_DIR, else "
+                                    "the run id's first part)")
+    web.add_argument("--learn-steps", dest="learn_steps", type=int,
+                     help="the run's learning ticks, for its progress (default: from RUN_DIR, else 60000)")
+    web.add_argument("--eval-steps", dest="eval_steps", type=int,
+                     help="the run's evaluation ticks (default: from RUN_DIR, else 60000)")
     flags.add_transport(p, mode="client")
     p.set_defaults(func=cmd_watch, mode=None)  # None: what RUN_DIR's run needs, else client
