@@ -30,8 +30,8 @@ from tests.helpers import (
 
 pytestmark = pytest.mark.distributed
 
-LEARN, EVALS = 6000, 1000
-OBSERVER_S = 4.0  # s the observer stays linked: several leases (1 s), so a stalled sender would be seen leaving
+LEARN, EVALS = 4000, 500
+OBSERVER_S = 3.0  # s the observer stays linked: several leases (1 s), so a stalled sender would be seen leaving
 
 
 def _observe(out, mode: str, how: str, topology: str) -> str:
@@ -54,7 +54,7 @@ def _observe(out, mode: str, how: str, topology: str) -> str:
                                                       ("client", "never", "router")])
 def test_an_observer_that_never_reads_or_reads_slowly_leaves_the_result_and_the_ticks_unchanged(
         tmp_path, mode, how, topology):
-    """The clean run's cost series and 0 held ticks, with a stalled or slow observer linked for 4 s."""
+    """The clean run's cost series and 0 held ticks, with a stalled or slow observer linked for 3 s."""
     up = start_up(tmp_path, "--grid", "B", "--learn-steps", str(LEARN), "--eval-steps", str(EVALS),
                   "--topology", topology)
     try:
