@@ -348,8 +348,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
     cfg = flags.experiment_config(args)
     load_grid(args.grid)  # validate before spawning workers
-    records, curves, wall = run_experiment(cfg, [args.grid], cfg.algorithms, cfg.protocol.trials,
-                                           workers=flags.workers(args), show_progress=not args.quiet)
+    with flags.cluster(args) as cluster:
+        records, curves, wall = run_experiment(cfg, [args.grid], cfg.algorithms, cfg.protocol.trials,
+                                               workers=None if cluster else flags.workers(args),
+                                               show_progress=not args.quiet, cluster=cluster)
     path = write_summary(Path(args.out), cfg, records, wall, curves)
     print(format_table(summarize(records), cfg.algorithms))
     steps = len(records) * cfg.protocol.total_steps
@@ -369,10 +371,11 @@ def cmd_table(args: argparse.Namespace) -> int:
     loaded = {g.name: g for g in map(load_grid, given)}  # results and files carry each grid's name
     grids = list(loaded)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    records, curves, wall = run_experiment(cfg, [str(g.source) for g in loaded.values()], cfg.algorithms,
-                                           cfg.protocol.trials, workers=flags.workers(args),
-                                           show_progress=not args.quiet)
+    with flags.cluster(args) as cluster:  # connected before --out is made: an unreachable one leaves nothing
+        out.mkdir(parents=True, exist_ok=True)
+        records, curves, wall = run_experiment(cfg, [str(g.source) for g in loaded.values()], cfg.algorithms,
+                                               cfg.protocol.trials, workers=None if cluster else flags.workers(args),
+                                               show_progress=not args.quiet, cluster=cluster)
     orc = {g: asdict(oracle(loaded[g])) for g in grids}
     write_summary(out, cfg, records, wall, curves, extra={"oracle": orc})
     table = summarize(records)
@@ -388,11 +391,12 @@ def cmd_table(args: argparse.Namespace) -> int:
 
 
 def _add_batch(p: argparse.ArgumentParser, out: str, writes: str) -> None:
-    """The flags of an in-process batch of runs: protocol, --algorithms, --out, --workers, --quiet."""
+    """The flags of an in-process batch of runs: protocol, --algorithms, --out, --workers, --cluster, --quiet."""
     p.add_argument("--algorithms", help="comma list of global,local,dreward,dvf (default all)")
     flags.add_protocol(p)
     flags.add_out(p, "DIR", f"directory for {writes} (default {out})", default=out)
     flags.add_workers(p)
+    flags.add_cluster(p)
     flags.add_quiet(p)
 
 
@@ -401,7 +405,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = flags.add_command(
         sub, "experiment", "algorithms x trials on one grid, in process",
         "Runs every algorithm (global reward, local, distributed reward, distributed value function) for "
-        "--trials trials on one grid with the in-process engine, over worker processes, and prints the "
+        "--trials trials on one grid with the in-process engine, over local worker processes or a Dask "
+        "cluster's workers (--cluster), and prints the "
         "evaluation cost of each with its 95% confidence interval. It writes summary.json (every run's "
         "record and cost curve) into --out.",
         ["dvf experiment --grid B --trials 10",
@@ -413,7 +418,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = flags.add_command(
         sub, "table", "the paper's Table 1 on all grids, with plots",
         "The paper's whole experiment: every algorithm on grids A-D (or --grids), in process, beside the "
-        "paper's figures and each grid's oracle bound. It writes into --out: table.md (Table 1 with ranks), "
+        "paper's figures and each grid's oracle bound, on local worker processes or a Dask cluster "
+        "(--cluster). It writes into --out: table.md (Table 1 with ranks), "
         "summary.json, fig3_GRID.png (cumulative evaluation cost, like the paper's Fig. 3) and "
         "grid_GRID.png (each grid's drawing, like Fig. 2).",
         ["dvf table --out runs/table",

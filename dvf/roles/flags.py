@@ -20,6 +20,9 @@ CHECKPOINT_EVERY = 1000
 RECOVERY_MODES = ("continue", "exact")
 # The one rule for --workers on every command (dvf.engine.experiment.default_workers applies it).
 WORKERS_HELP = "worker processes (default: one per core, at most 8)"
+CLUSTER_HELP = ("run on a Dask cluster: tcp://HOST:PORT (a running `dask scheduler`) or local:N (N Dask workers "
+                "on this machine); the same results as the local pool (default: the local pool of --workers; "
+                "needs pip install 'dvf[cluster]')")
 QUIET_HELP = "no progress bar or step lines; the result lines only"
 JSON_HELP = "print the result as one JSON document on standard output (for scripts)"
 
@@ -70,6 +73,22 @@ def workers(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise UsageError(f"--workers {args.workers}: give at least 1")
     return args.workers
+
+
+def add_cluster(p: argparse.ArgumentParser) -> None:
+    """--cluster ADDRESS, the same on every command that runs a sweep (dvf table, experiment, study)."""
+    p.add_argument("--cluster", metavar="ADDRESS", default=None, help=CLUSTER_HELP)
+
+
+def cluster(args: argparse.Namespace):
+    """The --cluster of a command as a context manager giving a connected Cluster, or None for the local pool.
+
+    Checks the value (and that --workers is not given too) at once; connects on entering, so a command
+    enters it before it writes anything.
+    """
+    from dvf.engine.cluster import open_cluster  # Dask itself loads only on entering, and only for --cluster
+
+    return open_cluster(args.cluster, args.workers is not None)
 
 
 def add_quiet(p: argparse.ArgumentParser) -> None:

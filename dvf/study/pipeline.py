@@ -2,7 +2,9 @@
 
 Stages, each cached in OUT/cache so that a second call (or one after an interruption) only writes the
 report: the ideal-walk floors, Table 1 with costs by episode tick under two evaluation explorations,
-the per-node diagnosis of grid C, the ablations, and the audit over generated grids.
+the per-node diagnosis of grid C, the ablations, the audit over generated grids, and the audit on the
+shipped real feeders and generated 64-distributor trees. The engine's stages run on local worker
+processes or on a Dask cluster (--cluster), with the same results.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from dvf.config import ALGORITHMS, ExperimentConfig, ProtocolConfig, load_experiment
+from dvf.engine.cluster import Cluster
 from dvf.engine.experiment import default_workers
 from dvf.study import audit, diagnose, floor, runs
 from plant import oracle
@@ -43,6 +46,9 @@ ABLATIONS: dict[str, tuple[str, list[str]]] = {
 PAPER_RANKS = {"A": ("global", "dvf", "dreward", "local"), "B": ("dvf", "dreward", "global", "local"),
                "C": ("dvf", "global", "dreward", "local"), "D": ("dvf", "dreward", "global", "local")}
 FAMILIES = ("chain", "tree", "mesh")
+REAL_FEEDERS = ("case33bw", "sb-lv-rural1")  # shipped in configs/grids (dvf import; docs/large-grids.md)
+TREE_SIZE = 64  # distributors of the audit's generated trees (dvf gen --family tree --branching 3)
+TREE_CITY_SHARES = (1.0, 0.75, 0.5)  # in turn over the trees' seeds
 
 
 @dataclass(frozen=True)
@@ -53,17 +59,19 @@ class Plan:
     trials: int
     audit_grids: int  # per family
     audit_trials: int
+    feeder_trials: int  # on each real feeder and generated tree
+    feeder_trees: int  # generated TREE_SIZE-distributor trees, seeds 0..feeder_trees-1
     eval_epsilons: tuple[float, ...] = (0.05, 0.0)
 
     @classmethod
     def full(cls) -> Plan:
-        """The paper's protocol, 10 trials; 50 generated grids per family, 5 trials each."""
-        return cls(load_experiment().protocol, 10, 50, 5)
+        """The paper's protocol, 10 trials; 50 generated grids per family, 5 trials each; 10 on the feeders, 6 trees."""
+        return cls(load_experiment().protocol, 10, 50, 5, 10, 6)
 
     @classmethod
     def quick(cls) -> Plan:
-        """A few minutes: short runs, 2 trials, 2 generated grids per family."""
-        return cls(ProtocolConfig(episode_steps=100, learn_steps=1200, eval_steps=600), 2, 2, 2)
+        """A few minutes: short runs, 2 trials, 2 generated grids per family, 2 trials on the feeders, 1 tree."""
+        return cls(ProtocolConfig(episode_steps=100, learn_steps=1200, eval_steps=600), 2, 2, 2, 2, 1)
 
 
 def config(plan: Plan, overrides: list[str] | None = None) -> ExperimentConfig:
@@ -98,14 +106,17 @@ def stage_floors(plan: Plan, out: Path) -> dict:
     return res
 
 
-def stage_table(plan: Plan, out: Path, workers: int, progress: bool = True) -> list[dict]:
+def stage_table(plan: Plan, out: Path, workers: int, progress: bool = True,
+                cluster: Cluster | None = None) -> list[dict]:
     """Table 1's runs, each evaluated under every rate of plan.eval_epsilons."""
     jobs = [j for g in PAPER_GRIDS for j in runs.grid_jobs(_paper_file(g), config(plan), ALGORITHMS, plan.trials,
                                                            plan.eval_epsilons, parts=2)]
-    return [r for res in runs.run_jobs(jobs, out / "cache" / "runs", workers, "table", progress) for r in res]
+    return [r for res in runs.run_jobs(jobs, out / "cache" / "runs", workers, "table", progress, cluster)
+            for r in res]
 
 
-def stage_ablations(plan: Plan, out: Path, workers: int, progress: bool = True) -> dict[str, list[dict]]:
+def stage_ablations(plan: Plan, out: Path, workers: int, progress: bool = True,
+                    cluster: Cluster | None = None) -> dict[str, list[dict]]:
     """Table 1 under every ablation (evaluation at the default exploration only)."""
     jobs, names = [], []
     gamma = load_experiment().learning.gamma
@@ -115,7 +126,7 @@ def stage_ablations(plan: Plan, out: Path, workers: int, progress: bool = True) 
             for j in runs.grid_jobs(_paper_file(g), cfg, ALGORITHMS, plan.trials, plan.eval_epsilons[:1], parts=1):
                 jobs.append(j)
                 names.append(name)
-    results = runs.run_jobs(jobs, out / "cache" / "runs", workers, "ablations", progress)
+    results = runs.run_jobs(jobs, out / "cache" / "runs", workers, "ablations", progress, cluster)
     by: dict[str, list[dict]] = {n: [] for n in ABLATIONS}
     for n, res in zip(names, results, strict=True):
         by[n] += res
@@ -148,7 +159,8 @@ def audit_specs(plan: Plan) -> list[GridSpec]:
     return specs
 
 
-def stage_audit(plan: Plan, out: Path, workers: int, progress: bool = True) -> list[dict]:
+def stage_audit(plan: Plan, out: Path, workers: int, progress: bool = True,
+                cluster: Cluster | None = None) -> list[dict]:
     """Every audit grid's features and the four algorithms' mean evaluation costs on it."""
     gdir = out / "grids"
     gdir.mkdir(parents=True, exist_ok=True)
@@ -168,13 +180,63 @@ def stage_audit(plan: Plan, out: Path, workers: int, progress: bool = True) -> l
     _write(fpath, known)
     cfg = config(plan)
     jobs = [j for p in grids for j in runs.grid_jobs(p, cfg, ALGORITHMS, plan.audit_trials, plan.eval_epsilons[:1])]
-    results = runs.run_jobs(jobs, out / "cache" / "runs", workers, "audit", progress)
+    results = runs.run_jobs(jobs, out / "cache" / "runs", workers, "audit", progress, cluster)
     eps = f"{plan.eval_epsilons[0]:g}"
     rows = []
     for f, res in zip(feats, results, strict=True):
         costs = {a: float(np.mean([r["eval"][eps]["mean"] for r in res if r["algorithm"] == a])) for a in ALGORITHMS}
         rows.append({"grid": res[0]["grid"], **f, "cost": costs})
     return rows
+
+
+def tree_specs(plan: Plan) -> list[GridSpec]:
+    """The audit's generated trees: TREE_SIZE distributors, up to 3 children each, city shares TREE_CITY_SHARES."""
+    return [GridSpec(family="tree", distributors=TREE_SIZE, branching=3, seed=k,
+                     city_share=TREE_CITY_SHARES[k % len(TREE_CITY_SHARES)]) for k in range(plan.feeder_trees)]
+
+
+def feeder_files(plan: Plan, out: Path) -> tuple[list[str], dict[str, dict]]:
+    """The real feeders' files and the generated trees' (written into OUT/feeders), and each one's features."""
+    fdir = out / "feeders"
+    fdir.mkdir(parents=True, exist_ok=True)
+    fpath = out / "cache" / "feeder_grids.json"
+    known = json.loads(fpath.read_text()) if fpath.exists() else {}
+    files = []
+    for name in REAL_FEEDERS:
+        g = load_grid(name)
+        if name not in known:
+            known[name] = {"kind": "real", **audit.features(g), "lines": g.n_lines}
+        files.append(str(g.source))
+    for spec in tree_specs(plan):
+        name = f"tree{spec.distributors}-s{spec.seed}"
+        path = fdir / f"{name}.toml"
+        if name not in known or not path.exists():
+            text, g, _ = generate(spec, name)
+            path.write_text(text)
+            known[name] = {"kind": "generated", **audit.features(g), "lines": g.n_lines,
+                           "city_share": spec.city_share}
+        files.append(str(path))
+    _write(fpath, known)
+    return files, known
+
+
+def stage_feeders(plan: Plan, out: Path, workers: int, progress: bool = True,
+                  cluster: Cluster | None = None) -> list[dict]:
+    """The four algorithms on every real feeder and generated tree: per grid its features and every run's cost."""
+    files, known = feeder_files(plan, out)
+    cfg = config(plan)
+    # One job per grid and algorithm: a batch big enough for the engine, and small enough to share the workers.
+    jobs = [j for f in files for a in ALGORITHMS
+            for j in runs.grid_jobs(f, cfg, (a,), plan.feeder_trials, plan.eval_epsilons[:1])]
+    results = runs.run_jobs(jobs, out / "cache" / "runs", workers, "feeders", progress, cluster)
+    eps = f"{plan.eval_epsilons[0]:g}"
+    by_grid: dict[str, dict] = {}
+    for res in results:
+        for r in res:
+            row = by_grid.setdefault(r["grid"], {"grid": r["grid"], **known[r["grid"]], "trials": {}})
+            row["trials"].setdefault(r["algorithm"], {})[r["trial"]] = r["eval"][eps]["mean"]
+    return [{**row, "trials": {a: [ts[t] for t in sorted(ts)] for a, ts in row["trials"].items()}}
+            for row in by_grid.values()]
 
 
 def _write(path: Path, doc) -> None:
@@ -184,10 +246,12 @@ def _write(path: Path, doc) -> None:
     os.replace(tmp, path)
 
 
-def run_study(out: Path, quick: bool, workers: int | None = None, progress: bool = True) -> Path:
+def run_study(out: Path, quick: bool, workers: int | None = None, progress: bool = True,
+              cluster: Cluster | None = None) -> Path:
     """Run (or resume) every stage and write OUT/study.md with its figures; returns the report's path.
 
     progress: a line on stderr as each stage ends and as jobs finish (dvf study --quiet: none).
+    cluster: run the engine's stages on a Dask cluster instead of `workers` local processes.
     """
     from dvf.study import report
 
@@ -202,12 +266,15 @@ def run_study(out: Path, quick: bool, workers: int | None = None, progress: bool
 
     floors = stage_floors(plan, out)
     say("floors done")
-    table = stage_table(plan, out, workers, progress)
+    table = stage_table(plan, out, workers, progress, cluster)
     say("Table 1 done")
     diag = stage_diagnosis(plan, out, floors)
     say("diagnosis of C done")
-    abl = stage_ablations(plan, out, workers, progress)
+    abl = stage_ablations(plan, out, workers, progress, cluster)
     say("ablations done")
-    aud = stage_audit(plan, out, workers, progress)
+    aud = stage_audit(plan, out, workers, progress, cluster)
     say("audit done")
-    return report.write_report(out, plan, quick, floors, table, diag, abl, aud, time.perf_counter() - t0)
+    feeders = stage_feeders(plan, out, workers, progress, cluster)
+    say("feeders done")
+    return report.write_report(out, plan, quick, floors, table, diag, abl, aud, time.perf_counter() - t0,
+                               feeders)

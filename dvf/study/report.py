@@ -421,8 +421,78 @@ def audit_figure(rows: list[dict], others: list[str]):
     return fig
 
 
+def _paired_wins(rows: list[dict], other: str) -> tuple[int, int]:
+    """Trials where dvf's evaluation cost is below `other`'s in the same trial, and the trials, over rows."""
+    pairs = [(d, o) for r in rows for d, o in zip(r["trials"]["dvf"], r["trials"][other], strict=True)]
+    return sum(d < o for d, o in pairs), len(pairs)
+
+
+def _best_trials(rows: list[dict]) -> tuple[int, int]:
+    """Trials where dvf's cost is the lowest of the four, and the trials."""
+    won = n = 0
+    for r in rows:
+        for costs in zip(*(r["trials"][a] for a in ALGORITHMS), strict=True):
+            won += min(range(len(costs)), key=costs.__getitem__) == ALGORITHMS.index("dvf")
+            n += 1
+    return won, n
+
+
+def _wilson_cell(won: int, n: int) -> tuple[str, float, float]:
+    p, lo, hi = audit.wilson(won, n)
+    return f"{won}/{n} = {p:.0%} [{lo:.0%}, {hi:.0%}]", lo, hi
+
+
+def section_feeders(plan, rows: list[dict], cmd: str) -> list[str]:
+    """The claim on the shipped real feeders and generated 64-distributor trees: costs, ranks, paired win rates."""
+    from dvf.study.pipeline import REAL_FEEDERS, TREE_SIZE
+
+    others = [a for a in ALGORITHMS if a != "dvf"]
+    trees = [r for r in rows if r["kind"] == "generated"]
+    shares = ", ".join(dict.fromkeys(f"{r['city_share']:g}" for r in trees))
+    seeds = "seed 0" if len(trees) == 1 else f"seeds 0-{len(trees) - 1}"
+    out = ["## 5. The claim on real feeders and large trees", "",
+           f"The shipped real feeders ({', '.join(f'`{f}`' for f in REAL_FEEDERS)}, imported by `dvf import`; "
+           f"docs/large-grids.md) and {len(trees)} generated tree{'s' if len(trees) != 1 else ''} of {TREE_SIZE} "
+           f"distributors (`dvf gen --family tree --distributors {TREE_SIZE} --branching 3`, {seeds}, city "
+           f"shares {shares} in turn), the four algorithms with {plan.feeder_trials} trials each, the protocol of "
+           "section 1. Mean evaluation cost per tick with its 95 % CI, and the ranks from lowest cost:", "",
+           "| grid | distributors | lines | city-less share | " + " | ".join(NAMES[a] for a in ALGORITHMS)
+           + " | ranks |", "|---|---|---|---|" + "---|" * len(ALGORITHMS) + "---|"]
+    for r in rows:
+        means = {a: float(np.mean(r["trials"][a])) for a in ALGORITHMS}
+        out.append(f"| {r['grid']} | {r['distributors']} | {r['lines']} | {r['citiless_share']:.0%} | "
+                   + " | ".join(_ci(r["trials"][a]) for a in ALGORITHMS)
+                   + f" | {' < '.join(sorted(means, key=means.get))} |")
+    out += ["", f"Table: `{cmd}` (stage 6).", "",
+            "The four algorithms' runs of one trial share its random streams (the same resets), so each trial "
+            "is a pair: the distributed value function wins it against another algorithm where its evaluation "
+            "cost in that trial is the lower. Win rates over the trials, with 95 % Wilson intervals:", "",
+            "| grids | trials | vs " + " | vs ".join(NAMES[a] for a in others) + " | lowest of all four |",
+            "|---|---|" + "---|" * len(others) + "---|"]
+    pooled = [("real feeders", [r for r in rows if r["kind"] == "real"]),
+              (f"{TREE_SIZE}-distributor trees", trees), ("all", rows)]
+    verdicts = []
+    for label, rs in [(r["grid"], [r]) for r in rows] + pooled:
+        if not rs:
+            continue
+        cells = []
+        for a in others:
+            cell, lo, hi = _wilson_cell(*_paired_wins(rs, a))
+            cells.append(cell)
+            if (label, rs) in pooled:
+                verdicts.append((label, a, lo, hi))
+        n = sum(len(r["trials"]["dvf"]) for r in rs)
+        out.append(f"| {label} | {n} | " + " | ".join(cells) + f" | {_wilson_cell(*_best_trials(rs))[0]} |")
+    out += ["", f"Table: `{cmd}` (stage 6).", "", "**Where the claim holds** on these grids (pooled trials):"]
+    for label, a, lo, hi in verdicts:
+        state = ("holds (the interval is above 1/2)" if lo > 0.5 else "fails (the interval is below 1/2)" if hi < 0.5
+                 else "is not decided (the interval contains 1/2)")
+        out.append(f"* {label}: dvf beating {NAMES[a]} {state}.")
+    return out + [""]
+
+
 def write_report(out: Path, plan, quick: bool, floors: dict, table: list[dict], diag: dict, abl: dict,
-                 aud: list[dict], wall_s: float) -> Path:
+                 aud: list[dict], wall_s: float, feeders: list[dict] | None = None) -> Path:
     """Write OUT/study.md and OUT/img/*.png; returns the report's path."""
     img = out / "img"
     img.mkdir(parents=True, exist_ok=True)
@@ -430,12 +500,14 @@ def write_report(out: Path, plan, quick: bool, floors: dict, table: list[dict], 
     p = plan.protocol
     text = ["# Study: where distributed value functions win and lose, and why", "",
             f"Written by `{cmd}` (this call: {wall_s / 60:,.1f} min; stages already in OUT/cache are not rerun). "
-            "The full study from nothing took 63 min on this project's 2-core machine: Table 1 4 min, "
-            f"the diagnosis 1 min, the ablations 14 min, the audit 44 min. Protocol: {p.learn_steps} "
+            "The full study from nothing took 40 min on this project's 2-core machine with `--cluster local:2`, "
+            "beside other work (2026-12-23): Table 1 1.3 min, the diagnosis 0.4 min, the ablations 6 min, the "
+            f"audit 24 min, the feeders 8 min. Protocol: {p.learn_steps} "
             f"learning and {p.eval_steps} evaluation ticks, episodes of {p.episode_steps} ticks, seed {p.seed}. "
             "Every number below is in OUT/cache as JSON; every table and figure names the stage that made it.", "",
             *section_cost(plan, floors, table, img, cmd), *section_c(plan, diag, abl, table, cmd),
-            *section_ablations(plan, table, abl, img, cmd), *section_audit(plan, aud, img, cmd)]
+            *section_ablations(plan, table, abl, img, cmd), *section_audit(plan, aud, img, cmd),
+            *(section_feeders(plan, feeders, cmd) if feeders else [])]
     path = out / "study.md"
     path.write_text("\n".join(text) + "\n")
     return path

@@ -2,8 +2,9 @@
 
 A job is one grid with a batch of runs; it learns once and then evaluates once per evaluation
 exploration rate, each from a copy of the learned engine (so the first rate's cost series is the one
-`dvf table` records, bit for bit). Jobs run on worker processes and are cached on disk by content,
-so an interrupted study resumes where it stopped.
+`dvf table` records, bit for bit). Jobs run on worker processes, or on a Dask cluster's workers
+(--cluster), and are cached on disk by content, so an interrupted study resumes where it stopped; on a
+cluster the client writes the cache, as each job's result comes back.
 """
 
 from __future__ import annotations
@@ -22,10 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from dvf.config import ExperimentConfig
+from dvf.engine import cluster as dask_cluster
 from dvf.engine.local import LocalEngine, RunSpec
 from dvf.results import cost_sha256
 from dvf.ticks import Timeline
-from plant.grid import load_grid
+from plant.grid import Grid, load_grid
 
 BUCKETS = (0, 5, 10, 30)  # first tick within the episode of each cost bucket; the last runs to the episode's end
 
@@ -71,9 +73,12 @@ def with_eval_epsilon(cfg: ExperimentConfig, eps: float) -> ExperimentConfig:
     return dataclasses.replace(cfg, learning=dataclasses.replace(cfg.learning, eval_epsilon=eps))
 
 
-def run_job(job: Job) -> list[dict]:
-    """Every run of the job: its grid, algorithm, trial, and per evaluation rate the mean and bucket costs."""
-    grid = load_grid(job.grid_file)
+def run_job(job: Job, grid: Grid | None = None) -> list[dict]:
+    """Every run of the job: its grid, algorithm, trial, and per evaluation rate the mean and bucket costs.
+
+    grid: the job's grid, already loaded (on a cluster's worker, from the bytes the client sent).
+    """
+    grid = load_grid(job.grid_file) if grid is None else grid
     p = job.cfg.protocol
     engine = LocalEngine(grid, with_eval_epsilon(job.cfg, job.eval_epsilons[0]), list(job.specs))
     while engine.tick < p.learn_steps:
@@ -94,17 +99,48 @@ def run_job(job: Job) -> list[dict]:
     return out
 
 
+def _store(path: Path, res: list[dict]) -> None:
+    """Write a job's result to its cache file whole or not at all."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(res))
+    os.replace(tmp, path)
+
+
 def _run_cached(args: tuple[Job, str]) -> tuple[int, list[dict]]:
     job, path = args
     res = run_job(job)
-    tmp = Path(path).with_suffix(".tmp")
-    tmp.write_text(json.dumps(res))
-    os.replace(tmp, path)
+    _store(Path(path), res)
     return job.run_ticks, res
 
 
-def run_jobs(jobs: list[Job], cache_dir: Path, workers: int, label: str, progress: bool = True) -> list[list[dict]]:
-    """Results of every job, from the cache where a job ran before; progress on stderr unless not `progress`."""
+def _cluster_job(grid: dask_cluster.GridBlob, cfg: dask_cluster.Blob, specs: tuple[RunSpec, ...],
+                 eval_epsilons: tuple[float, ...]) -> list[dict]:
+    """On a Dask worker: run_job from the grid's and config's bytes."""
+    job = Job(grid.source, dask_cluster.open_config(cfg), specs, eval_epsilons)
+    return run_job(job, dask_cluster.open_grid(grid))
+
+
+def _on_cluster(cluster: dask_cluster.Cluster, jobs: list[Job], todo: list[int], paths: list[Path]):
+    """(k, run-ticks, result) of the jobs `todo` as the cluster finishes them, each cached here on arrival."""
+    grids: dict[str, dask_cluster.GridBlob] = {}
+    for k in todo:
+        if jobs[k].grid_file not in grids:
+            grids[jobs[k].grid_file] = dask_cluster.grid_blob(load_grid(jobs[k].grid_file))
+    cfgs = {id(jobs[k].cfg): dask_cluster.config_blob(jobs[k].cfg) for k in todo}
+    args = [(grids[jobs[k].grid_file], cfgs[id(jobs[k].cfg)], jobs[k].specs, jobs[k].eval_epsilons) for k in todo]
+    sizes = [len(todo) - rank for rank in range(len(todo))]  # todo is biggest first already
+    for i, res in cluster.run(_cluster_job, args, sizes):
+        k = todo[i]
+        _store(paths[k], res)
+        yield k, jobs[k].run_ticks, res
+
+
+def run_jobs(jobs: list[Job], cache_dir: Path, workers: int, label: str, progress: bool = True,
+             cluster: dask_cluster.Cluster | None = None) -> list[list[dict]]:
+    """Results of every job, from the cache where a job ran before; progress on stderr unless not `progress`.
+
+    cluster: run the jobs on its workers instead of `workers` local processes (the same results and cache).
+    """
     cache_dir.mkdir(parents=True, exist_ok=True)
     paths = [cache_dir / f"{j.key()}.json" for j in jobs]
     results: list[list[dict] | None] = [json.loads(p.read_text()) if p.exists() else None for p in paths]
@@ -113,20 +149,23 @@ def run_jobs(jobs: list[Job], cache_dir: Path, workers: int, label: str, progres
     if not todo:
         return results  # type: ignore[return-value]
     say = print if progress else (lambda *a, **k: None)
+    where = cluster.describe() if cluster is not None else f"{workers} worker(s)"
     say(f"study {label}: {len(todo)} of {len(jobs)} jobs to run, {total / 1e6:,.1f} M run-ticks "
-          f"on {workers} worker(s)", file=sys.stderr, flush=True)
+        f"on {where}", file=sys.stderr, flush=True)
     t0, done = time.perf_counter(), 0
     # Biggest first: the workers finish together.
     todo.sort(key=lambda k: -jobs[k].run_ticks * load_grid(jobs[k].grid_file).n_lines)
     args = [(jobs[k], str(paths[k])) for k in todo]
-    if workers <= 1:
-        it = map(_run_cached, args)
-        pool = None
+    pool = None
+    if cluster is not None:
+        it = _on_cluster(cluster, jobs, todo, paths)
+    elif workers <= 1:
+        it = ((k, *_run_cached(a)) for k, a in zip(todo, args, strict=True))
     else:
         pool = mp.get_context("spawn").Pool(workers)  # never fork: see engine.experiment
-        it = pool.imap(_run_cached, args)
+        it = ((k, *r) for k, r in zip(todo, pool.imap(_run_cached, args), strict=True))
     try:
-        for k, (ticks, res) in zip(todo, it, strict=True):
+        for k, ticks, res in it:
             results[k] = res
             done += ticks
             el = time.perf_counter() - t0
@@ -137,6 +176,8 @@ def run_jobs(jobs: list[Job], cache_dir: Path, workers: int, label: str, progres
         if pool is not None:
             pool.terminate()
             pool.join()
+        if cluster is not None:
+            it.close()  # cancels what is still on the cluster
     return results  # type: ignore[return-value]
 
 
