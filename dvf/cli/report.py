@@ -269,6 +269,17 @@ def _grid_canvas(xy: np.ndarray):
     return fig, ax, ppu
 
 
+def grid_xy(grid: Grid) -> np.ndarray:
+    """(buses, 2) where a grid's drawing puts each bus: the file's positions where it has them all, else a tree."""
+    from plant.generate import grid_layout
+
+    names = grid.bus_names
+    if all(n in grid.positions for n in names):
+        return np.array([grid.positions[n] for n in names], dtype=float)
+    pos = grid_layout(grid)
+    return _clear_leaves(grid, np.array([pos[n] for n in names], dtype=float))
+
+
 def grid_figure(grid: Grid):
     """Fig. 2-like drawing of a grid, as a matplotlib Figure: providers, distributors, cities, line ids.
 
@@ -276,14 +287,8 @@ def grid_figure(grid: Grid):
     (generated and imported feeders). Each label goes beside its symbol, or along its line, where it
     overlaps no other label and no symbol (tests/test_figures.py checks this on every shipped grid).
     """
-    from plant.generate import grid_layout
-
     names = grid.bus_names
-    if all(n in grid.positions for n in names):
-        xy = np.array([grid.positions[n] for n in names], dtype=float)
-    else:
-        pos = grid_layout(grid)
-        xy = _clear_leaves(grid, np.array([pos[n] for n in names], dtype=float))
+    xy = grid_xy(grid)
     fig, ax, ppu = _grid_canvas(xy)
     scale = ppu / 0.8  # symbols and fonts shrink with the drawing
     t = ax.set_title(_grid_title(grid), fontsize=8)

@@ -353,24 +353,9 @@ ORACLE_RESTARTS = 200  # dvf oracle's default: the page shows the bound dvf orac
 SYMBOL_SHARE = 0.3  # a symbol's radius as a share of the shortest distance between two buses: none overlap
 
 
-def grid_xy(grid: Grid) -> np.ndarray:
-    """(buses, 2) where `dvf table`'s grid_X.png draws each bus: the file's positions, else the tree layout.
-
-    The same choice as report.grid_figure's, from the same functions (tests/test_web.py holds them equal).
-    """
-    from dvf.cli.report import _clear_leaves
-    from plant.generate import grid_layout
-
-    names = grid.bus_names
-    if all(n in grid.positions for n in names):
-        return np.array([grid.positions[n] for n in names], dtype=float)
-    pos = grid_layout(grid)
-    return _clear_leaves(grid, np.array([pos[n] for n in names], dtype=float))
-
-
 def scene_of(grid: Grid, run: str, algorithm: str, learn: int, evals: int) -> dict:
     """The page's fixed part: every bus where grid_X.png has it, every line, each distributor's table size."""
-    from dvf.cli.report import _grid_title
+    from dvf.cli.report import _grid_title, grid_xy
 
     xy = grid_xy(grid)
     names, nd, nu = grid.bus_names, grid.n_dist, grid.n_unknown
