@@ -85,7 +85,7 @@ def observer_qos(members: tuple[str, ...]) -> list[dict]:
 # Receiving workers of a process with a network link (TCP, TLS): zenoh closes a dead TCP link with SO_LINGER
 # 10 s, a close() that blocks the worker it runs on until the peer acknowledges or 10 s pass, and a link's
 # sending and receiving tasks may each run one. On one worker that stalls every other link of the process,
-# and its peers see it leave; with 2 a cut still stalled a grid, with 4 it ticked on (docs/faults.md#a-cut-link).
+# and its peers see it leave; with 2 a cut still stalled a grid, with 4 it mostly ticked on (docs/faults.md#a-cut-link).
 # Unix-domain sockets close at once, so a local run keeps one worker.
 NETWORK_RX_WORKERS = 4
 
