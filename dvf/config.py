@@ -117,6 +117,22 @@ def load(cls: type[T], path: str | Path | None, overrides: list[str] | None = No
 CONFIG_DIR = Path(os.environ.get("DVF_CONFIG_DIR", Path(__file__).resolve().parents[1] / "configs"))
 PAPER = CONFIG_DIR / "experiments" / "paper.toml"
 ALGORITHMS = ("global", "local", "dreward", "dvf")  # the four weightings of docs/model.md section 5
+AGENT_FAULT_MODES = ("continue", "stop")  # what a run does when an agent raises or answers out of range
+
+
+def agents_label(algorithm: str, agents: tuple[tuple[str, str], ...]) -> str:
+    """What a record calls a run's rule: the algorithm, or its agents (`NAME`, `dvf+D3=NAME`)."""
+    if not agents:
+        return algorithm
+    named = dict(agents)
+    base = named.pop("*", algorithm)
+    return "+".join([base, *(f"{d}={a}" for d, a in sorted(named.items()))])
+
+
+def agent_for(algorithm: str, agents: tuple[tuple[str, str], ...], distributor: str) -> str:
+    """The agent a distributor runs: its own --agent D=NAME, else --agent NAME, else the algorithm."""
+    named = dict(agents)
+    return named.get(distributor, named.get("*", algorithm))
 
 
 @dataclass(frozen=True)
@@ -264,10 +280,30 @@ class RunConfig:
     # continue: a restarted process rejoins where the run is (ticks ran on without it);
     # exact: every process rolls back to the last snapshot all of them hold and replays (docs/faults.md)
     recovery: str = "continue"
+    # Distributors whose agent is not `algorithm`: (distributor or "*" for all, agent name) pairs (--agent).
+    agents: tuple[tuple[str, str], ...] = ()
+    # continue: a faulty agent's distributor holds its lines from the fault on; stop: the run stops there
+    on_agent_fault: str = "continue"
 
     def __post_init__(self) -> None:
         if self.recovery not in ("continue", "exact"):
             raise ConfigError(f"recovery is {self.recovery!r}; use continue or exact")
+        if self.on_agent_fault not in AGENT_FAULT_MODES:
+            raise ConfigError(f"on_agent_fault is {self.on_agent_fault!r}; use continue or stop")
+
+    def agent_of(self, distributor: str) -> str:
+        """The agent a distributor runs: its own --agent D=NAME, else --agent NAME, else the algorithm."""
+        return agent_for(self.algorithm, self.agents, distributor)
+
+    @cached_property
+    def label(self) -> str:
+        """What the run's record calls its rule: the algorithm, or the agents (agents_label)."""
+        return agents_label(self.algorithm, self.agents)
+
+    @cached_property
+    def broadcasts_global_reward(self) -> bool:
+        """Whether the plant publishes the global reward: for a global-reward rule, or any user agent."""
+        return any(a == "global" or a not in ALGORITHMS for a in (self.algorithm, *(n for _, n in self.agents)))
 
     @cached_property  # asked on every wait of a tick
     def stall_s(self) -> float:
@@ -286,7 +322,10 @@ class RunConfig:
     def of(cls, grid: GridIdentity, algorithm: str, trial: int, experiment: ExperimentConfig,
            run_id: str | None = None, **options: Any) -> RunConfig:
         """The run config of a loaded grid; the run id defaults to GRID-ALGORITHM-sSEED-tTRIAL."""
-        run_id = run_id or default_run_id(grid.name, algorithm, experiment.protocol.seed, trial)
+        agents = options.get("agents") or ()
+        # An agent's name may hold '/' or ':' (a file), which a key cannot: a run with agents names them by hash.
+        rule = algorithm if not agents else "agents-" + hashlib.sha256(json.dumps(agents).encode()).hexdigest()[:8]
+        run_id = run_id or default_run_id(grid.name, rule, experiment.protocol.seed, trial)
         return cls(grid.name, str(grid.source), grid.sha256, check_algorithm(algorithm), trial, experiment, run_id,
                    **options)
 
@@ -303,6 +342,9 @@ class RunConfig:
             "run": self.run_id,
             "recovery": self.recovery,
         }
+        if self.agents:  # absent otherwise: a run of the four keeps the digest (and checkpoints) it had
+            doc["agents"] = [list(a) for a in self.agents]
+            doc["on_agent_fault"] = self.on_agent_fault
         return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 

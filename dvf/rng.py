@@ -24,6 +24,7 @@ class Stream(IntEnum):
     RESET = 3  # resistor levels at an episode start (node 0 = the plant, k = line index)
     ORACLE = 4  # tools only (random settings and restarts of `dvf oracle`), never in a run
     GENERATE = 5  # tools only (`dvf gen`: topology, cities, margins), never in a run
+    AGENT = 6  # a user's agent's own draws (node_agent.protocol.Draws.uniform)
 
 
 def mix(z: np.ndarray) -> np.ndarray:

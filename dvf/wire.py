@@ -152,10 +152,14 @@ class Obs(Msg):
 
 @dataclass(frozen=True)
 class Neighbour(Msg):
-    """Node `i` -> neighbours at each tick: V_i(x'_i) and R_i of the transition into x'."""
+    """Node `i` -> neighbours at each tick: V_i(x'_i) and R_i of the transition into x'.
+
+    ``value`` is None from a node whose agent is out (it raised or answered out of range): its
+    neighbours leave it out of their updates, as a neighbour that did not report.
+    """
 
     KIND: ClassVar[str] = "nb"
-    value: float
+    value: float | None
     reward: float | None
 
 

@@ -252,7 +252,10 @@ class OneTable:
 
     def act(self, tick: int, s: int) -> tuple[int, float]:
         """ql.act for one state: (epsilon-greedy action, V(s))."""
-        u_explore, u_action, u_tie = self._draws(tick)
+        return self.act_drawn(tick, s, *self._draws(tick))
+
+    def act_drawn(self, tick: int, s: int, u_explore: float, u_action: float, u_tie: float) -> tuple[int, float]:
+        """act() with the tick's three uniforms given (an agent is handed them: node_agent.protocol.Draws)."""
         return ql.act_one(self._table()[0], s * self.n_a, self.n_a, u_explore < self.timeline.epsilon(tick),
                           u_action, 0.0 if self.first else u_tie)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
+import sys
 import time
 
 import numpy as np
@@ -11,6 +12,7 @@ import numpy as np
 from dvf import wire
 from dvf.checkpoint import FIX_MISMATCH, CheckpointError
 from dvf.config import RunConfig
+from dvf.engine.agents import make_host
 from dvf.errors import RunError
 from dvf.lifecycle import HELLO_EVERY_S, Role, serve, serve_group
 from dvf.membership import Change
@@ -19,8 +21,11 @@ from dvf.steps import Steps
 from dvf.ticks import Timeline, act_and_value
 from dvf.transport import TransportConfig
 from node_agent import qlearning as ql
+from node_agent import registry
 from node_agent.agent import TabularAgents, scalar_face, tables_sha256
-from node_agent.weights import SPARSE_WEIGHTS_MIN_DIST, needs_neighbours, weight_rows
+from node_agent.host import state_sha256
+from node_agent.protocol import Observation
+from node_agent.weights import Terms, needs_neighbours, row_terms
 from plant import spaces, topology
 from plant.grid import load_grid
 
@@ -55,14 +60,8 @@ class Node(Role):
         self.index = {j: g.node_index(j) for j in self.neighbours}  # neighbour -> distributor index
         self.views = spaces.view_index(g).select(np.array([i]))
         self.lines = tuple(int(g.line_ids[li]) for li in self.views.line)
-        self.agents = TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], [rc.trial], self.timeline, self.compiled,
-                                    budget_mib=rc.experiment.learning.node_table_budget_mib)
-        # The table's ints-and-floats face: a dense one with no numpy per tick, a sparse one (a distributor
-        # with many lines) through the kernels. Either way the same bits.
-        self.table = scalar_face(self.agents)
         self.action_mult = tuple(self.views.action_mult.tolist())  # a request is (a // mult) % 3 - 1
         self._requests_of: dict[int, tuple[int, ...]] = {}  # action -> its requests, as the node takes them
-        self.need_r, self.need_v = needs_neighbours(rc.algorithm)
         self.n_states = int(g.n_states[i])
         self.outages = topology.for_grid(g, rc.experiment.outages)
         # What the model allows a neighbour's message to say (docs/model.md section 4): |R_j| is at most
@@ -86,6 +85,19 @@ class Node(Role):
         self.s_prev: int | None = None  # x_{t-1} and a_{t-1}: the transition the next update is of
         self.a_prev: int | None = None
         self.restored_tick: int | None = None
+        self._init_learner(rc, name)
+
+    def _init_learner(self, rc: RunConfig, name: str) -> None:
+        """The built-in rule's table (from its checkpoint, if any) and what it hears from whom."""
+        g, i = self.grid, self.i
+        self.algorithm = rc.agent_of(name)  # a built-in rule here; a user's agent is a UserNode
+        self.need_r, self.need_v = needs_neighbours(self.algorithm)
+        self.need_g = self.algorithm == "global"
+        self.agents = TabularAgents(g.n_states[[i]], g.n_actions[[i]], [i], [rc.trial], self.timeline, self.compiled,
+                                    budget_mib=rc.experiment.learning.node_table_budget_mib)
+        # The table's ints-and-floats face: a dense one with no numpy per tick, a sparse one (a distributor
+        # with many lines) through the kernels. Either way the same bits.
+        self.table = scalar_face(self.agents)
         # Exact recovery restores at the orchestrator's rollback instead, from a snapshot every process holds.
         got = None if self.exact else self.ckpt.load(shapes=self.agents.table_shapes())
         if got is not None:
@@ -125,15 +137,11 @@ class Node(Role):
     def rollback_to(self, tick: int) -> None:
         """Back to snapshot `tick` (0: a fresh table): the observation of `tick` is the next acted on."""
         if tick == 0:
-            self.agents.reset_tables()
+            self._reset_learner()
             self.s_prev = self.a_prev = None
             self.updates = 0
         else:
-            a, meta = self.ckpt.load_snapshot(tick, shapes=self.agents.table_shapes())
-            self.agents.load_tables(a)
-            self.s_prev, self.a_prev = (None, None) if meta["no_prev"] else (int(a["s_prev"][0, 0]),
-                                                                              int(a["a_prev"][0, 0]))
-            self.updates = int(meta["updates"])
+            self._load_snapshot(tick)
         self.t = tick
         # A neighbour's value kept from tick `tick` on is what the replay sends again (every message is a
         # pure function of its tick and sender), so it stays. An observation does not: acting on one kept
@@ -144,6 +152,16 @@ class Node(Role):
         self.nb = {k: m for k, m in self.nb.items() if k >= tick}
         self.grw = {k: m for k, m in self.grw.items() if k >= tick}
         self.svc.log(tick, "restore", checkpoint_tick=tick, updates=self.updates, q_sha256=self.q_sha256())
+
+    def _reset_learner(self) -> None:
+        self.agents.reset_tables()
+
+    def _load_snapshot(self, tick: int) -> None:
+        """The table, the transition and the update count of snapshot `tick`."""
+        a, meta = self.ckpt.load_snapshot(tick, shapes=self.agents.table_shapes())
+        self.agents.load_tables(a)
+        self.s_prev, self.a_prev = (None, None) if meta["no_prev"] else (int(a["s_prev"][0, 0]), int(a["a_prev"][0, 0]))
+        self.updates = int(meta["updates"])
 
     def q_sha256(self) -> str:
         """Digest of this node's table (float32 bytes, state-major; sparse: its written rows)."""
@@ -208,7 +226,8 @@ class Node(Role):
         if m.sender not in self.neighbours:
             self.svc.bad["unknown-sender"] += 1
             return
-        if abs(m.value) > self.max_value or (m.reward is not None and abs(m.reward) > self.max_reward):
+        if (m.value is not None and abs(m.value) > self.max_value) or (m.reward is not None
+                                                                       and abs(m.reward) > self.max_reward):
             self.svc.bad["out-of-range"] += 1  # no such value or reward in this model; it would poison the table
             return
         if m.tick > self.total_ticks:
@@ -263,7 +282,7 @@ class Node(Role):
         if self.need_r or self.need_v:
             for j in self.neighbours:
                 svc.route(keys.nb(j), wire.Neighbour, "@key", self._on_neighbour)
-        if self.rc.algorithm == "global":
+        if self.need_g:
             svc.route(keys.reward, wire.GlobalReward, "plant", self._on_reward)
         svc.route(keys.ctl, wire.Control, "orchestrator", self._on_ctl)
         svc.watch_members(self._on_member)
@@ -345,7 +364,7 @@ class Node(Role):
         if self.exact:  # tick by tick, never a jump
             if not (yield from self._wait_or_give_up(lambda: self.t in self.obs, "observation of tick {t}")):
                 return None
-            if self.rc.algorithm == "global" and self.s_prev is not None and self.timeline.learns(self.t - 1) \
+            if self.need_g and self.s_prev is not None and self.timeline.learns(self.t - 1) \
                     and not (yield from self._wait_or_give_up(lambda: self.t in self.grw,
                                                               "global reward of tick {t}")):
                 return None
@@ -363,16 +382,25 @@ class Node(Role):
             self.t = t
         self.replay = False
         learning = self.s_prev is not None and self.timeline.learns(t - 1)
-        if self.rc.algorithm == "global" and learning and not (yield from self._wait_or_give_up(
+        if self.need_g and learning and not (yield from self._wait_or_give_up(
                 lambda: t in self.grw, "global reward of tick {t}")):
             return None
         return self.obs.pop(t)
 
     def _act(self, o: wire.Obs) -> tuple[int, int | None, float]:
         """Act from the observation and publish the request and V(x'); returns (s_act, a, V(x'))."""
-        keys, t = self.keys, o.tick
+        t = o.tick
         s_next, s_reset = o.state, o.act_state
         a, v_next = act_and_value(self.table, t, s_next, s_reset, o.final)
+        if not math.isfinite(v_next):  # cannot happen with range-checked inputs; never let one spread
+            raise RunError(f"node {self.name}: its table holds a non-finite value at tick {t}; "
+                           f"delete its checkpoint and start it again")
+        self._publish(o, a, v_next)
+        return (s_next if s_reset is None else s_reset), a, v_next
+
+    def _publish(self, o: wire.Obs, a: int | None, v_next: float | None) -> None:
+        """The request of action `a` (none at the final observation) and V(x') with R_i, to the neighbours."""
+        keys, t = self.keys, o.tick
         if a is not None:
             requests = self._requests_of.get(a)
             if requests is None:  # spaces.requests of one node, for each action it takes
@@ -382,11 +410,7 @@ class Node(Role):
                 self.svc.put(self.req_key, req)
             else:
                 self.batch.add(req)
-        if not math.isfinite(v_next):  # cannot happen with range-checked inputs; never let one spread
-            raise RunError(f"node {self.name}: its table holds a non-finite value at tick {t}; "
-                           f"delete its checkpoint and start it again")
         self.svc.put(self.nb_key, wire.make(wire.Neighbour, keys.run, t, self.name, value=v_next, reward=o.reward))
-        return (s_next if s_reset is None else s_reset), a, v_next
 
     def ticks(self) -> Steps:
         """Follow the plant tick by tick until the final observation or a stop."""
@@ -397,7 +421,7 @@ class Node(Role):
                 return
             t = o.tick
             s_act, a, v_next = self._act(o)
-            if self.s_prev is not None and self.timeline.learns(t - 1) and o.reward is not None:
+            if self._learns(o):
                 yield from self._learn(t, o.reward, v_next, o.final)
             for inbox in (self.obs, self.nb, self.grw):
                 if inbox and min(inbox) <= t:
@@ -413,30 +437,23 @@ class Node(Role):
             elif every and self.t % every == 0:
                 self._checkpoint_behind()
 
+    def _learns(self, o: wire.Obs) -> bool:
+        """Whether the observation just acted on ends a transition to learn (the tick before learns)."""
+        return self.s_prev is not None and self.timeline.learns(o.tick - 1) and o.reward is not None
+
     def stop(self) -> int:
         """Bye, with the table's digest, the update counts, the bad messages and the CPU used."""
         self.svc.log(self.t or 0, "bye", q_sha256=self.q_sha256(), updates=self.updates,
                      partial_ticks=self.partial_ticks, bad=dict(self.svc.bad), **self.usage())
         return 0
 
-    def _weight_rows(self, reported: tuple[int, ...]):
-        """Row i of WR and of WV over the neighbours that reported, each as (columns, weights) (_columns).
-
-        The columns are all N as in the engine's dense sums, or from SPARSE_WEIGHTS_MIN_DIST
-        distributors on, as there, the nonzero ones ascending. A few sets in a whole run, so kept.
-        """
+    def _weight_rows(self, reported: tuple[int, ...]) -> tuple[Terms, Terms]:
+        """weights.row_terms over the neighbours that reported; a few sets in a whole run, so kept."""
         rows = self._rows.get(reported)
         if rows is None:
-            pair = weight_rows(self.rc.algorithm, self.i, reported, self.n, self.rc.experiment.learning.f_self_weight)
-            rows = self._rows[reported] = tuple(self._columns(w) for w in pair)
+            rows = self._rows[reported] = row_terms(self.algorithm, self.i, reported, self.n,
+                                                    self.rc.experiment.learning.f_self_weight)
         return rows
-
-    def _columns(self, w: np.ndarray) -> tuple[tuple[int, ...], tuple[float, ...]]:
-        """The columns and their weights, as Python ints and floats."""
-        cols = np.arange(self.n) if self.n < SPARSE_WEIGHTS_MIN_DIST else np.flatnonzero(w)
-        if cols.size == 0:
-            cols = np.array([self.i])
-        return tuple(cols.tolist()), tuple(np.asarray(w[cols], dtype=np.float64).tolist())
 
     def _learn(self, t: int, r_own: float, v_own: float, final: bool = False) -> Steps:
         """Update Q[x_{t-1}, a_{t-1}] once the neighbour terms of tick t are here (or time out).
@@ -444,6 +461,24 @@ class Node(Role):
         The orchestrator's stop at the end of the run may come before the last tick's terms (they are
         on their way): the last update still waits for them, as the engine has them.
         """
+        yield from self._await_terms(t, final)
+        linked = self._linked(t - 1)
+        # F over the linked neighbours that reported for this tick (all of them in a clean run); one whose
+        # agent is out sends no value (None) and counts as one that did not report.
+        by_index = {self.index[j]: m for j, m in self.nb.get(t, {}).items() if j in linked and m.value is not None}
+        (r_cols, wr), (v_cols, wv) = self._weight_rows(tuple(sorted(by_index)))
+        if self.algorithm == "global":
+            reward_term = self.grw.pop(t)
+        else:
+            r_vec = [r_own if k == self.i else _reward(by_index.get(k)) for k in r_cols]
+            reward_term = ql.weighted_sum_one(wr, r_vec)
+        v_vec = [v_own if k == self.i else (0.0 if (m := by_index.get(k)) is None else m.value) for k in v_cols]
+        value_term = ql.weighted_sum_one(wv, v_vec)
+        self.table.learn(t - 1, self.s_prev, self.a_prev, reward_term, value_term)
+        self.updates += 1
+
+    def _await_terms(self, t: int, final: bool) -> Steps:
+        """Wait for the expected neighbours' messages of tick t, up to the tick timeout (exact: the give-up time)."""
         if self.need_r or self.need_v:
             # Exact recovery never updates with a term missing: a neighbour that is gone is waited for.
             complete = yield from self.wait_steps(functools.partial(self._terms_in, t),
@@ -456,19 +491,139 @@ class Node(Role):
             if not complete:
                 self.partial_ticks += 1
                 self.svc.log(t, "timeout", missing=[j for j in self._expected(t) if j not in self.nb.get(t, {})])
-        linked = self._linked(t - 1)
-        # F over the linked neighbours that reported for this tick (all of them in a clean run).
-        by_index = {self.index[j]: m for j, m in self.nb.get(t, {}).items() if j in linked}
-        (r_cols, wr), (v_cols, wv) = self._weight_rows(tuple(sorted(by_index)))
-        if self.rc.algorithm == "global":
-            reward_term = self.grw.pop(t)
-        else:
-            r_vec = [r_own if k == self.i else _reward(by_index.get(k)) for k in r_cols]
-            reward_term = ql.weighted_sum_one(wr, r_vec)
-        v_vec = [v_own if k == self.i else (0.0 if (m := by_index.get(k)) is None else m.value) for k in v_cols]
-        value_term = ql.weighted_sum_one(wv, v_vec)
-        self.table.learn(t - 1, self.s_prev, self.a_prev, reward_term, value_term)
+
+
+class UserNode(Node):
+    """A distributor whose agent is the user's (--agent NAME): AgentHost's calls in the node's tick order.
+
+    What it hears is what the built-in rules hear: its linked neighbours' V_j and R_j of the tick (those
+    that reported, and not out), and the global reward if the agent asks for it. An agent that faults is
+    out from that tick on: the node holds its lines (a request of zeros) and publishes no value, and the
+    orchestrator stops the run if it was started with --on-agent-fault stop.
+    """
+
+    INLINE = False  # the user's code runs in the main thread: a slow agent never holds Zenoh's receiving one
+
+    def _init_learner(self, rc: RunConfig, name: str) -> None:
+        self.algorithm = rc.agent_of(name)
+        self.host = make_host(self.grid, self.i, self.algorithm, self.timeline, rc.experiment.protocol.seed,
+                              rc.trial, rc.tick_timeout_s, rc.on_agent_fault, raises=False)
+        self.stop_on_fault = rc.on_agent_fault == "stop"
+        self.need_r = self.need_v = self.host.needs_neighbours
+        self.need_g = self.host.needs_global_reward
+        self.fault_logged = False
+        self._obs_now: Observation | None = None
+        self._holds = (0,) * len(self.lines)
+        got = None if self.exact else self.ckpt.load()
+        if got is not None:
+            try:
+                self.host.load_state(*got)
+            except Exception as e:  # noqa: BLE001 - the user's load_state_dict, on a file of theirs
+                raise CheckpointError(f"checkpoint {self.ckpt.path}: agent {self.algorithm} of {name} cannot load it "
+                                      f"({type(e).__name__}: {e}); {FIX_MISMATCH}") from None
+            self.restored_tick = int(got[1]["tick"])
+            self.updates = int(got[1].get("updates", 0))
+
+    def _state(self) -> tuple[dict[str, np.ndarray], dict]:
+        """The agent's state as checkpoint arrays and meta; RunError naming the fix if it cannot be saved."""
+        try:
+            return self.host.state_arrays()
+        except Exception as e:  # noqa: BLE001 - the user's state_dict
+            raise RunError(f"node {self.name}: agent {self.algorithm}'s state_dict() cannot be saved "
+                           f"({type(e).__name__}: {e}); make it return arrays and plain values "
+                           f"(dvf check-agent {self.algorithm})") from None
+
+    def save_checkpoint(self) -> None:
+        """The agent's state_dict (and the host's), as the built-in node saves its table."""
+        if not self.exact:
+            try:
+                self.ckpt.wait_saved()
+            finally:
+                arrays, meta = self._state()
+                self.ckpt.save(arrays, tick=-1 if self.t is None else self.t, updates=self.updates, **meta)
+
+    def _checkpoint_behind(self) -> None:
+        tick, (arrays, meta) = self.t, self._state()
+        digest = state_sha256(arrays, meta)
+        self.ckpt.save_behind(arrays, lambda a: self.svc.log(tick, "checkpoint", q_sha256=digest),
+                              tick=tick, updates=self.updates, **meta)
+
+    def _save_snapshot(self) -> None:
+        arrays, meta = self._state()
+        self.ckpt.save_snapshot(self.t, arrays, no_prev=self.s_prev is None, updates=self.updates, **meta)
+
+    def _reset_learner(self) -> None:
+        self.host.reset()
+        self.fault_logged = False
+
+    def _load_snapshot(self, tick: int) -> None:
+        arrays, meta = self.ckpt.load_snapshot(tick)
+        self.host.load_state(arrays, meta)
+        self.fault_logged = self.host.fault is not None
+        self.s_prev = self.a_prev = None if meta["no_prev"] else 0  # the agent keeps its own transition
+        self.updates = int(meta["updates"])
+
+    def q_sha256(self) -> str:
+        """Digest of the agent's state (host.state_sha256); zeros if its state_dict fails."""
+        try:
+            return self.host.state_sha256()
+        except Exception:  # noqa: BLE001 - the user's state_dict; the checkpoint names the cause
+            return "0" * 64  # the bye still says something of the schema's shape; the cause went to stderr
+
+    def _act(self, o: wire.Obs) -> tuple[int, int | None, float | None]:
+        obs = self._obs_now = self.host.observation(o.tick, o.state, o.act_state, o.reward, o.final,
+                                                    o.v_own_volt, o.lines)
+        a, v_next = self.host.step(obs)
+        self._note_fault(o.tick)
+        if a is None and not o.final:
+            # Out: its lines are held, said explicitly so that the plant need not wait for the tick timeout.
+            req = wire.make(wire.Request, self.keys.run, o.tick, self.name, lines=self.lines, requests=self._holds)
+            self.svc.put(self.req_key, req) if self.batch is None else self.batch.add(req)
+        self._publish(o, a, v_next)
+        return obs.act_state, (0 if a is None else a), v_next
+
+    def _on_neighbour(self, m: wire.Neighbour, key: str) -> None:
+        if self.host.fault is None:  # an agent that is out learns nothing: what it would hear is not kept
+            super()._on_neighbour(m, key)
+
+    def _learns(self, o: wire.Obs) -> bool:
+        return self.s_prev is not None and self._obs_now is not None and self.host.wants_learn(self._obs_now)
+
+    def _learn(self, t: int, r_own: float, v_own: float | None, final: bool = False) -> Steps:
+        yield from self._await_terms(t, final)
+        linked, got = self._linked(t - 1), self.nb.get(t, {})
+        values, rewards = {}, {}
+        for j in self.neighbours:  # in the grid's order, as the in-process run hands them
+            m = got.get(j)
+            if m is not None and j in linked and m.value is not None:
+                values[j], rewards[j] = m.value, _reward(m)
+        g_reward = self.grw.pop(t, None) if self.need_g else None
+        self.host.learn(self._obs_now, v_own, values, rewards, g_reward)
+        self._note_fault(t)
         self.updates += 1
+
+    def _note_fault(self, tick: int) -> None:
+        """Say once that the agent is out: an event (the orchestrator stops a stop-on-fault run) and a stderr line."""
+        if self.host.fault is None or self.fault_logged:
+            return
+        self.fault_logged = True
+        self.svc.log(tick, "agent-fault", agent=self.algorithm[:200], line=self.host.fault[:500],
+                     stop=self.stop_on_fault)
+        print(f"dvf node: {self.host.fault}", file=sys.stderr, flush=True)
+
+    def stop(self) -> int:
+        """Bye, with the agent's state digest and the time its calls took."""
+        calls = {k: {"calls": c, "seconds": round(s, 6)} for k, (c, s) in self.host.calls.items()}
+        self.svc.log(self.t or 0, "bye", q_sha256=self.q_sha256(), updates=self.updates,
+                     partial_ticks=self.partial_ticks, bad=dict(self.svc.bad), agent=self.algorithm[:200],
+                     agent_calls=calls, **({"agent_fault": self.host.fault[:500]} if self.host.fault else {}),
+                     **self.usage())
+        return 0
+
+
+def node_class(rc: RunConfig, name: str) -> type[Node]:
+    """The node of a distributor: a built-in rule's, or a UserNode for the agent --agent gave it."""
+    return Node if registry.is_builtin(rc.agent_of(name)) else UserNode
 
 
 class GroupBatch:
@@ -535,9 +690,10 @@ def main(tc: TransportConfig, rc: RunConfig, names: list[str]) -> int:
     (docs/large-grids.md; figures in docs/performance.md).
     """
     if len(names) == 1:
-        return serve(lambda svc: Node(svc, rc, names[0]), tc, rc, "node", names[0], f"node-{names[0]}",
-                     inline=Node.runs_inline())
+        cls = node_class(rc, names[0])
+        return serve(lambda svc: cls(svc, rc, names[0]), tc, rc, "node", names[0], f"node-{names[0]}",
+                     inline=cls.runs_inline())
     group = f"{names[0]}-{names[-1]}"
     batch = GroupBatch(group, len(names))
-    return serve_group(lambda svc, name: Node(svc, rc, name, batch=batch), tc, rc, "node", names,
+    return serve_group(lambda svc, name: node_class(rc, name)(svc, rc, name, batch=batch), tc, rc, "node", names,
                        f"node-{group}", idle=batch.flush)

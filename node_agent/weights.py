@@ -51,3 +51,23 @@ def weight_matrices(algorithm: str, adjacency: np.ndarray, self_weight: float = 
 def needs_neighbours(algorithm: str) -> tuple[bool, bool]:
     """Whether a node must wait for its neighbours' rewards, and for their values, each tick."""
     return algorithm == "dreward", algorithm == "dvf"
+
+
+Terms = tuple[tuple[int, ...], tuple[float, ...]]  # the columns a node sums over and their weights
+
+
+def row_terms(algorithm: str, i: int, reported, n_nodes: int, self_weight: float = -1.0) -> tuple[Terms, Terms]:
+    """Row i of WR and of WV over the neighbours that reported, each as (columns, weights) of Python numbers.
+
+    The columns are all N as in the engine's dense sums, or from SPARSE_WEIGHTS_MIN_DIST distributors
+    on, as there, the nonzero ones ascending: summed in this order they give the engine's bits.
+    """
+    pair = weight_rows(algorithm, i, reported, n_nodes, self_weight)
+    return _columns(pair[0], i, n_nodes), _columns(pair[1], i, n_nodes)
+
+
+def _columns(w: np.ndarray, i: int, n_nodes: int) -> Terms:
+    cols = np.arange(n_nodes) if n_nodes < SPARSE_WEIGHTS_MIN_DIST else np.flatnonzero(w)
+    if cols.size == 0:
+        cols = np.array([i])
+    return tuple(cols.tolist()), tuple(np.asarray(w[cols], dtype=np.float64).tolist())

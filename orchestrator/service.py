@@ -80,6 +80,8 @@ class Orchestrator(Role):
         self.holding: dict[str, list[int]] = {}
         self.rolled: set[str] = set()
         self.recovery_due = False
+        self.agent_faults: dict[str, str] = {}  # node -> the line its agent's fault gave (--agent)
+        self.agent_stop: str | None = None  # the first fault of a run started with --on-agent-fault stop
 
     # ---- checkpoints -----------------------------------------------------------------------------
     def save_checkpoint(self) -> None:
@@ -125,6 +127,11 @@ class Orchestrator(Role):
             peers = m.data.get("missing")
             self.waiting[who] = [str(w)[:64] for w in peers[:8]] if isinstance(peers, list) else []
         self._departure(who, m)
+        if m.event == "agent-fault" and who.startswith("node/") and who in self.need:
+            line = str(m.data.get("line", "an agent fault"))[:500]
+            self.agent_faults.setdefault(who.removeprefix("node/"), line)
+            if m.data.get("stop") is True and self.agent_stop is None:
+                self.agent_stop = line
         if m.event == "bye":
             self.byes[who] = m.data
             if who == "plant/plant":  # the highest: a forged early bye cannot undo the real one
@@ -245,7 +252,9 @@ class Orchestrator(Role):
         svc.announce()
         self.events.write("run", run=keys.run, grid=self.grid.name, algorithm=self.rc.algorithm,
                           trial=self.rc.trial, seed=p.seed, learn_steps=p.learn_steps,
-                          eval_steps=p.eval_steps, digest=self.rc.digest)
+                          eval_steps=p.eval_steps, digest=self.rc.digest,
+                          **({"agents": [list(x) for x in self.rc.agents], "on_agent_fault": self.rc.on_agent_fault}
+                             if self.rc.agents else {}))
         restored = self._restore()
         if restored and not self.wait(lambda: not self.duplicate(), DUPLICATE_GRACE_S + 1.0):
             return False
@@ -310,11 +319,13 @@ class Orchestrator(Role):
     def ticks(self) -> None:
         """Pace the plant until every tick's cost is in; ask for lost costs, give up on a run that stalls."""
         total, svc = self.timeline.total, self.svc
-        bar = _bar(total, self.progress, f"{self.grid.name}/{self.rc.algorithm}")
+        bar = _bar(total, self.progress, f"{self.grid.name}/{self.rc.label}")
         t0 = time.perf_counter()
         last_progress = last_resend = time.monotonic()
         while self.done < total:
             svc.pump(0.5)
+            if self.agent_stop is not None:
+                raise OrchestratorError(self.agent_stop)
             if self.recovery_due:
                 self._recover()
                 last_progress = time.monotonic()
@@ -349,7 +360,7 @@ class Orchestrator(Role):
         total, wall = self.timeline.total, self.wall_s
         self.taking_costs = False
         self._collect_byes(total)
-        rec = record(self.grid.name, self.rc.algorithm, self.rc.trial, self.rc.experiment, self.costs)
+        rec = record(self.grid.name, self.rc.label, self.rc.trial, self.rc.experiment, self.costs)
         nodes = {w.split("/")[1]: d for w, d in self.byes.items() if w.startswith("node/")}
         bad = {w: d.get("bad", {}) for w, d in self.byes.items() if d.get("bad")}
         if self.svc.bad:
@@ -357,6 +368,7 @@ class Orchestrator(Role):
         path = write_summary(self.out, self.rc.experiment, [rec], wall, extra={
             "engine": "zenoh", "run_id": self.keys.run, "ticks_per_second": round(total / wall, 1) if wall else None,
             "nodes": nodes, "held_ticks": len(self.held), "bad_messages": bad,
+            "agent_faults": [self.agent_faults[n] for n in sorted(self.agent_faults)],
             "severed": self.departures.severed(total),
             "may_differ_from_clean_run": self.departures.reasons(len(self.held), total),
             "tick_us": self.byes.get("plant/plant", {}).get("tick_us"),

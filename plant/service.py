@@ -93,8 +93,7 @@ class Plant(Role):
         self.obs_keys = [svc.keys.obs(n) for n in self.names]
         self.member_ids = {n: f"node/{n}" for n in self.names}  # as the membership names them
         self.node_lines = [tuple(int(self.grid.line_ids[li]) for li in lv.line[v]) for v in self.node_views]
-        self.view_line_ids = [int(self.grid.line_ids[li]) for li in lv.line]
-        self.view_bounds = [*lv.starts.tolist(), int(lv.owner.size)]
+        self.readings = spaces.Readings(self.grid, lv)
         self.granted = 0
         self.expected: set[str] = set(self.names)
         # Nodes this tick waits for: the expected ones alive when its observations went out (a
@@ -160,21 +159,16 @@ class Plant(Role):
         """Tick `tick`'s observations to every node (and the global reward to global-reward nodes)."""
         if self.ckpt.enabled:  # only a checkpointing plant needs the snapshot
             self._snapshot(tick, s_next, s_act, r, v_bus, level)
-        lv, run, final = self.sim.views, self.keys.run, self.timeline.is_final(tick)
+        run, final = self.keys.run, self.timeline.is_final(tick)
         live, who = self.svc.members.live, self.member_ids
         self.tick_expected = {n for n in self.expected if live.get(who[n])}
-        if r is not None and self.rc.algorithm == "global":
+        if r is not None and self.rc.broadcasts_global_reward:
             g = float(spaces.global_reward(r)[0])
             self.svc.put(self.keys.reward, wire.GlobalReward(run, tick, "plant", reward=g))
-        other_v, levels = v_bus[lv.other_bus].tolist(), level[lv.line].tolist()
-        ids, bounds = self.view_line_ids, self.view_bounds
-        states, own_v = s_next.tolist(), v_bus.tolist()
+        own_v, lines = self.readings(v_bus, level)
+        states = s_next.tolist()
         acts = None if s_act is None else s_act.tolist()
         rs = None if r is None else r[0].tolist()
-
-        def lines(i: int) -> tuple:
-            lo, hi = bounds[i], bounds[i + 1]
-            return tuple(zip(ids[lo:hi], other_v[lo:hi], levels[lo:hi], strict=True))
 
         groups: dict[str, list[int]] = {}
         for i, name in enumerate(self.names):

@@ -14,6 +14,7 @@ significant, like ``np.ravel_multi_index``:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -233,3 +234,26 @@ def global_reward(r: np.ndarray) -> np.ndarray:
     Negation is exact, so this is -step_cost; adding 0.0 turns the -0.0 of a cost of 0 into 0.0.
     """
     return -step_cost(r) + 0.0
+
+
+class Readings:
+    """Each distributor's raw measurements, as its `obs` message carries them: the plant's and the engine's one way."""
+
+    def __init__(self, grid: Grid, vw: ViewIndex) -> None:
+        self.vw = vw
+        self.line_ids = [int(grid.line_ids[li]) for li in vw.line]
+        self.bounds = [*vw.starts.tolist(), int(vw.owner.size)]
+
+    def __call__(self, v_bus: np.ndarray, level: np.ndarray) -> tuple[list[float], Callable[[int], tuple]]:
+        """(every bus's voltage, lines(i)): lines(i) is distributor i's (line id, other end's voltage, level)s.
+
+        ``v_bus`` and ``level`` are of one run (n_bus,) and (L,); a distributor's own voltage is v[i].
+        """
+        other_v, levels = v_bus[self.vw.other_bus].tolist(), level[self.vw.line].tolist()
+        ids, bounds = self.line_ids, self.bounds
+
+        def lines(i: int) -> tuple:
+            lo, hi = bounds[i], bounds[i + 1]
+            return tuple(zip(ids[lo:hi], other_v[lo:hi], levels[lo:hi], strict=True))
+
+        return v_bus.tolist(), lines

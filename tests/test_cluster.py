@@ -154,6 +154,7 @@ def test_workers_and_cluster_together_are_refused():
         dask_cluster.open_cluster("local:2", workers_given=True)
 
 
+@pytest.mark.slow  # a minute: CI runs it with the slow tests
 @pytest.mark.timeout(300)
 def test_dvf_study_quick_on_a_local_cluster_writes_the_local_report(tmp_path):
     """dvf study --quick --cluster local:2 writes the report and the cache that dvf study --quick writes."""

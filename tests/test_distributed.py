@@ -116,7 +116,7 @@ def test_in_process_peers_learn_exactly_what_the_engine_learns(tmp_path):
 
 
 @pytest.mark.timeout(600)
-@pytest.mark.parametrize("grid", ["B", "C"])
+@pytest.mark.parametrize("grid", ["B", pytest.param("C", marks=pytest.mark.slow)])  # C: a minute; CI runs it
 def test_dvf_up_equals_the_engine_for_every_algorithm(tmp_path, grid):
     """dvf up on grids B and C gives the engine's exact cost series for every algorithm and lists its processes."""
     cfg = steps_cfg(1500, 500)

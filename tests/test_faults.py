@@ -106,7 +106,11 @@ def test_neighbours_cut_off_by_a_frozen_node_see_it_again_and_the_summary_says_f
         assert run.up.wait(timeout=150) == 0
     summary = read_summary(tmp_path)
     spans = {(s["node"], s["neighbour"]): s for s in summary["severed"]}
-    assert set(spans) == {("D0", "D1"), ("D2", "D1")}
+    # Thawed, D1 may itself find the links its neighbours closed and go on without them until they are back:
+    # that span is real and is listed too, but it is the neighbours' spans this test is about.
+    assert {("D0", "D1"), ("D2", "D1")} <= set(spans)
+    assert {node for node, neighbour in spans if neighbour != "D1"} <= {"D1"}, spans
+    spans = {key: span for key, span in spans.items() if key[1] == "D1"}
     for (node, _), span in spans.items():
         joined = logged(tmp_path, "neighbour-joined", who=f"node/{node}", neighbour="D1")[0]
         left = logged(tmp_path, "neighbour-left", who=f"node/{node}", neighbour="D1")[0]
@@ -151,6 +155,7 @@ def test_corrupt_checkpoint_is_refused_and_kept(tmp_path):
     assert ckpt.read_bytes() == b"not a checkpoint at all"
 
 
+@pytest.mark.slow  # 45 s: CI runs it with the slow tests
 @pytest.mark.timeout(600)
 def test_chaos_random_kills_restarts_and_bursts_of_bad_messages(tmp_path):
     """Grid D runs to the end through three random node kills, their restarts and a stream of forged messages,

@@ -111,7 +111,8 @@ def test_the_summary_schema_rejects_a_broken_summary(tmp_path):
         "unknown top field": lambda d: d.update(extra_field=1),
         "unknown run field": lambda d: d["runs"][0].update(speed=3),
         "unknown learning field": lambda d: d["config"]["learning"].update(beta=0.5),
-        "unknown algorithm": lambda d: d["runs"][0].update(algorithm="sarsa"),
+        "unknown algorithm": lambda d: d["config"].update(algorithms=["sarsa"]),
+        "empty rule": lambda d: d["runs"][0].update(algorithm=""),
         "wrong type": lambda d: d["runs"][0].update(trial="0"),
         "zenoh fields on the local engine": lambda d: d.update(run_id="x"),
         "zenoh engine without its fields": lambda d: d.update(engine="zenoh"),
@@ -249,10 +250,11 @@ def test_the_summary_schema_knows_every_field_the_code_writes():
             if isinstance(call, ast.Call) and getattr(call.func, "id", None) == "write_summary":
                 for kw in call.keywords:
                     if kw.arg == "extra":
-                        extras[path.name] = _dict_keys(kw.value)
+                        extras[path.name] = extras.get(path.name, set()) | _dict_keys(kw.value)
     zenoh = s["allOf"][0]["then"]["required"]
     assert extras["service.py"] == {"engine", *zenoh}, "the orchestrator's fields of summary.json"
-    assert extras["report.py"] == {"oracle"}, "dvf table's fields of summary.json"
+    assert extras["report.py"] == {"oracle", "agents", "agent_faults", "agent_call_us"}, \
+        "dvf table's and dvf experiment --agent's fields of summary.json"
     assert set(s["properties"]) == base | extras["service.py"] | extras["report.py"]
     assert s["$defs"]["run"]["required"] == [f.name for f in dataclasses.fields(RunRecord)]
 

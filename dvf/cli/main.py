@@ -10,7 +10,8 @@ from dvf import __version__, command
 
 # The modules with a register(sub), in the order `dvf --help` lists them.
 COMMANDS = ("dvf.cli.report", "dvf.cli.study", "dvf.cli.grids", "dvf.cli.launcher", "dvf.cli.demo",
-            "dvf.roles.commands", "dvf.cli.router", "dvf.cli.compose", "dvf.cli.watch", "dvf.cli.acl")
+            "dvf.roles.commands", "dvf.cli.router", "dvf.cli.compose", "dvf.cli.watch", "dvf.cli.acl",
+            "dvf.cli.agents")
 DESCRIPTION = ("Distributed Value Functions (Schneider, Wong, Moore and Riedmiller, ICML 1999) on a simulated "
                "DC power grid: in process, or as one Zenoh process per distributor.")
 

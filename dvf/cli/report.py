@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from dataclasses import asdict
 from pathlib import Path
 
@@ -352,13 +353,42 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from plant.grid import load_grid
 
     cfg = flags.experiment_config(args)
-    load_grid(args.grid)  # validate before spawning workers
+    grid = load_grid(args.grid)  # validate before spawning workers
+    if args.agent:
+        return _experiment_agents(args, cfg, grid)
     with flags.cluster(args) as cluster:
         records, curves, wall = run_experiment(cfg, [args.grid], cfg.algorithms, cfg.protocol.trials,
                                                workers=None if cluster else flags.workers(args),
                                                show_progress=not args.quiet, cluster=cluster)
     path = write_summary(Path(args.out), cfg, records, wall, curves)
     print(format_table(summarize(records), cfg.algorithms))
+    steps = len(records) * cfg.protocol.total_steps
+    print(f"{len(records)} runs, {steps} run-ticks in {wall:.1f} s ({steps / wall:,.0f} run-ticks/s); wrote {path}")
+    return 0
+
+
+def _experiment_agents(args: argparse.Namespace, cfg, grid) -> int:
+    """`dvf experiment --agent`: the agents' trials in process (dvf/engine/agents.py), the same table and summary."""
+    from dvf.config import agents_label, check_algorithm
+    from dvf.engine.agents import run_agent_trials
+    from dvf.errors import UsageError
+    from dvf.results import format_table, summarize, write_summary
+
+    if args.cluster:
+        raise UsageError("--agent runs on the local pool: leave out --cluster")
+    algorithm = check_algorithm(args.algorithms or "dvf")
+    pairs = flags.agent_pairs(args.agent, grid.distributors)
+    label = agents_label(algorithm, pairs)
+    say = None if args.quiet else (lambda line: print(f"{label}: {line}", file=sys.stderr, flush=True))
+    records, faults, calls, wall = run_agent_trials(str(grid.source), cfg, algorithm, pairs, cfg.protocol.trials,
+                                                    flags.workers(args), args.tick_timeout, args.on_agent_fault, say)
+    timing = {k: round(1e6 * s / n, 2) for k, (n, s) in calls.items() if n}
+    path = write_summary(Path(args.out), cfg, records, wall, extra={
+        "agents": [list(p) for p in pairs], "agent_faults": faults, "agent_call_us": timing})
+    print(format_table(summarize(records), [label]))
+    for line in faults:
+        print(line)
+    print("agent µs per call: " + ", ".join(f"{k} {v:g}" for k, v in timing.items()))
     steps = len(records) * cfg.protocol.total_steps
     print(f"{len(records)} runs, {steps} run-ticks in {wall:.1f} s ({steps / wall:,.0f} run-ticks/s); wrote {path}")
     return 0
@@ -418,6 +448,9 @@ def register(sub: argparse._SubParsersAction) -> None:
          "dvf experiment --grid C --algorithms dvf,local --learn-steps 3000 --eval-steps 1000 --quiet"])
     p.add_argument("--grid", required=True, help=flags.GRID_HELP)
     _add_batch(p, "runs/experiment", "summary.json")
+    flags.add_agent_flags(p)
+    p.add_argument("--tick-timeout", dest="tick_timeout", type=float, default=5.0,
+                   help="with --agent: seconds an agent's call may take before it is out (default 5)")
     p.set_defaults(func=cmd_experiment)
 
     p = flags.add_command(

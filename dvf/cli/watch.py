@@ -94,7 +94,7 @@ class View:
 
     def __init__(self) -> None:
         self.alive: dict[str, set[str]] = {}  # the watching service's membership: "role/id" -> live instances
-        self.values: dict[str, tuple[int, float]] = {}
+        self.values: dict[str, tuple[int, float | None]] = {}
         self.costs: list[tuple[float, int, float]] = []  # (arrival, tick, cost)
         self.last_event = ""
 
@@ -110,7 +110,7 @@ class View:
         for who in sorted(w for w in self.alive if not w.startswith("watch/")):
             up = "up  " if self.alive[who] else "DOWN"
             v = self.values.get(who.split("/")[-1])
-            lines.append(f"  {who:<28} {up}  {'' if v is None else f'V = {v[1]:9.3f} at tick {v[0]}'}")
+            lines.append(f"  {who:<28} {up}  {_value_text(v)}")
         if self.last_event:
             lines.append(f"  last event: {self.last_event}")
         return "\n".join(lines)
@@ -130,6 +130,13 @@ class View:
         """The latest event of any process."""
         if m.event != "ready":
             self.last_event = f"{m.event} from {m.sender} at tick {m.tick}"
+
+
+def _value_text(v: tuple[int, float | None] | None) -> str:
+    """A node's latest V_i(x') for the status lines (None: its agent is out)."""
+    if v is None:
+        return ""
+    return f"V = {'out':>9} at tick {v[0]}" if v[1] is None else f"V = {v[1]:9.3f} at tick {v[0]}"
 
 
 # ---- a run found by its directory ------------------------------------------------------------------

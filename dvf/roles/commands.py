@@ -22,7 +22,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     """The plant process of a distributed run."""
     from plant.service import main
 
-    rc = flags.run_config(args)
+    rc = flags.run_config(args, load_agents=False)  # the plant runs no agent: their files need not be here
     return main(member_transport(args, rc, "plant", "plant"), rc)
 
 
@@ -30,11 +30,12 @@ def cmd_node(args: argparse.Namespace) -> int:
     """One distributor process of a distributed run."""
     from node_agent.service import main
 
-    rc = flags.run_config(args)
+    rc = flags.run_config(args, load_agents=False)
     names = node_ids(args.id)
     g = load_grid(rc.grid_file)
     for name in names:
         g.node_index(name)
+    flags.agent_pairs([rc.agent_of(n) for n in names], g.distributors)  # only this host's agents must load
     return main(flags.member_transport(args, rc.run_id, g.distributors, "node", names[0]), rc, names)
 
 
@@ -55,7 +56,7 @@ def cmd_orchestrator(args: argparse.Namespace) -> int:
     """The orchestrator process of a distributed run."""
     from orchestrator.service import main
 
-    rc = flags.run_config(args)
+    rc = flags.run_config(args, load_agents=False)
     return main(member_transport(args, rc, "orchestrator", "orchestrator"), rc, Path(args.out),
                 progress=not args.quiet)
 

@@ -9,7 +9,15 @@ from dataclasses import replace
 from pathlib import Path
 
 from dvf import wire
-from dvf.config import PAPER, ExperimentConfig, RunConfig, check_algorithm, load_experiment, start_timeout_s
+from dvf.config import (
+    AGENT_FAULT_MODES,
+    PAPER,
+    ExperimentConfig,
+    RunConfig,
+    check_algorithm,
+    load_experiment,
+    start_timeout_s,
+)
 from dvf.errors import UsageError
 from dvf.transport import TransportConfig, member_zid, member_zids
 from plant.grid import load_grid
@@ -171,10 +179,51 @@ def add_run(p: argparse.ArgumentParser, grid: bool = True) -> None:
                    help="after a process dies: continue (it rejoins where the run is) or exact (every process rolls "
                         "back to the last common checkpoint and replays: the same result as a run with no fault; "
                         "needs --checkpoint-every > 0) (default continue)")
+    add_agent_flags(p)
 
 
-def run_config(args: argparse.Namespace) -> RunConfig:
-    """The run config of the run flags, every value checked; UsageError (one line) for a bad one."""
+def add_agent_flags(p: argparse.ArgumentParser) -> None:
+    """--agent NAME | D3=NAME (repeatable) and --on-agent-fault: a user's learning rule on some distributors."""
+    p.add_argument("--agent", action="append", default=[], metavar="NAME|D3=NAME",
+                   help="the learning rule of every distributor (NAME) or of one (D3=NAME), instead of --algorithm: "
+                        "global, local, dreward, dvf, module:Class, path/to/file.py:Class or a name `dvf agents` "
+                        "lists (repeatable; docs/agents.md)")
+    p.add_argument("--on-agent-fault", dest="on_agent_fault", default="continue", choices=AGENT_FAULT_MODES,
+                   help="when an agent raises, answers out of range or overruns the tick timeout: continue (its "
+                        "distributor holds its lines from then on) or stop (the run ends, naming it) "
+                        "(default continue)")
+
+
+def agent_pairs(values: list[str], distributors: tuple[str, ...], load: bool = True) -> tuple[tuple[str, str], ...]:
+    """--agent values as (distributor or "*", agent) pairs, each agent loadable; UsageError (one line) if not.
+
+    load False: names only (the plant and the orchestrator, which may run on a host without the agents' files).
+    """
+    from node_agent import registry  # the agents load only for a run that names one
+
+    out: dict[str, str] = {}
+    for v in values:
+        d, eq, name = v.partition("=")
+        d, name = (d, name) if eq else ("*", v)
+        if d != "*" and d not in distributors:
+            raise UsageError(f"--agent {v}: the grid has no distributor {d!r} (it has {', '.join(distributors[:8])}"
+                             f"{', ...' if len(distributors) > 8 else ''})")
+        if not name:
+            raise UsageError(f"--agent {v}: name an agent after '='")
+        if load and not registry.is_builtin(name):
+            try:
+                registry.load_class(name)
+            except registry.AgentError as e:
+                raise UsageError(str(e)) from None
+        out[d] = name
+    return tuple(sorted(out.items()))
+
+
+def run_config(args: argparse.Namespace, load_agents: bool = True) -> RunConfig:
+    """The run config of the run flags, every value checked; UsageError (one line) for a bad one.
+
+    load_agents False: --agent's names are taken without loading them (a process that runs no agent).
+    """
     check_algorithm(args.algorithm)
     grid = load_grid(args.grid)
     cfg = experiment_config(args)
@@ -187,7 +236,9 @@ def run_config(args: argparse.Namespace) -> RunConfig:
     rc = RunConfig.of(grid, args.algorithm, args.trial, cfg, args.run_id, tick_timeout_s=args.tick_timeout,
                       start_timeout_s=(start_timeout_s(grid.n_dist) if args.start_timeout is None
                                        else args.start_timeout), checkpoint_dir=args.checkpoint_dir,
-                      checkpoint_every=args.checkpoint_every, recovery=args.recovery)
+                      checkpoint_every=args.checkpoint_every, recovery=args.recovery,
+                      agents=agent_pairs(getattr(args, "agent", []), grid.distributors, load_agents),
+                      on_agent_fault=getattr(args, "on_agent_fault", "continue"))
     check_run_id(rc.run_id)
     return rc
 
@@ -213,6 +264,10 @@ def common_argv(args: argparse.Namespace) -> list[str]:
             out += [flag, str(val)]
     for s in args.set or []:
         out += ["--set", s]
+    for a in getattr(args, "agent", []):
+        out += ["--agent", a]
+    if getattr(args, "on_agent_fault", "continue") != "continue":
+        out += ["--on-agent-fault", args.on_agent_fault]
     return out
 
 

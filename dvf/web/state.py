@@ -81,7 +81,8 @@ class Model:
             if city is not None and tick >= self.volts.get(city, (-1, 0.0))[0]:
                 self.volts[city] = (tick, v_other)
 
-    def on_value(self, node: str, tick: int, value: float, reward: float | None, now: float | None = None) -> None:
+    def on_value(self, node: str, tick: int, value: float | None, reward: float | None,
+                 now: float | None = None) -> None:
         """A node's neighbour message: V_i(x') and R_i."""
         st = self.nodes.get(node)
         if st is None:
