@@ -73,7 +73,7 @@ def bad_agent(tmp_path: Path, how: str, at: int = 300, sleep_s: float = 0.4) -> 
     return f"{f}:Bad"
 
 
-@pytest.mark.parametrize("grid", ["B", "D"])
+@pytest.mark.parametrize("grid", ["B", pytest.param("D", marks=pytest.mark.slow)])
 def test_the_builtin_four_through_the_protocol_give_the_engines_cost_series(grid):
     """The adapter (node_agent/builtin.py) run as agents in process equals the fast engine, bit for bit, each rule."""
     cfg, g = steps_cfg(LEARN, EVALS), load_grid(grid)
@@ -137,8 +137,9 @@ def _in_process_sha(agents: dict[str, str], learn: int = LEARN, evals: int = EVA
 
 @pytest.mark.distributed
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize(("cls", "algorithm", "extra"), [("Dvf", "dvf", ()),
-                                                         ("Global", "global", ("--nodes-per-process", "2"))])
+@pytest.mark.parametrize(("cls", "algorithm", "extra"), [
+    ("Dvf", "dvf", ()),
+    pytest.param("Global", "global", ("--nodes-per-process", "2"), marks=pytest.mark.slow)])
 def test_a_users_agent_over_zenoh_gives_the_engines_cost_series(tmp_path, cls, algorithm, extra):
     """dvf up --agent NAME (NAME a built-in rule through the protocol: a UserNode) equals the engine's built-in, alone
     or with distributors grouped in processes, and with the global reward the plant then broadcasts."""
@@ -154,7 +155,7 @@ def test_a_users_agent_over_zenoh_gives_the_engines_cost_series(tmp_path, cls, a
 
 @pytest.mark.distributed
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("example", sorted(EXAMPLES))
+@pytest.mark.parametrize("example", ["sarsa", pytest.param("voltage_support", marks=pytest.mark.slow)])
 def test_each_example_over_zenoh_gives_its_in_process_cost_series(tmp_path, example):
     """dvf up --agent X and the in-process run of X (dvf experiment --agent X) give the same cost_series_sha256."""
     name = EXAMPLES[example]

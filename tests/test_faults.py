@@ -200,6 +200,7 @@ def test_chaos_random_kills_restarts_and_bursts_of_bad_messages(tmp_path):
     assert_every_tick_has_its_cost(tmp_path, summary)  # no tick lost
 
 
+@pytest.mark.slow  # half a minute: CI runs it with the slow tests
 @pytest.mark.timeout(240)
 def test_the_plant_killed_and_restarted_resumes_from_its_checkpoint(tmp_path):
     """The plant killed with -9 and restarted resumes from its checkpoint, every node rewinds with it, no tick lost."""
@@ -238,6 +239,7 @@ def test_a_plant_that_leaves_for_good_ends_the_run_in_one_line_that_says_how_to_
     assert (tmp_path / "checkpoints" / "plant.ckpt").exists()  # what it learned is kept for the resume
 
 
+@pytest.mark.slow  # half a minute: CI runs it with the slow tests (tests/test_recovery.py resumes exactly by default)
 @pytest.mark.timeout(240)
 def test_a_stopped_run_resumes_with_dvf_up_resume(tmp_path):
     """A run stopped by Ctrl-C resumes with dvf up --resume from every role's checkpoint and finishes every tick."""
