@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from dvf import wire
-from dvf.config import RunConfig
+from dvf.config import ALGORITHMS, RunConfig
 from dvf.errors import RunError
 from dvf.lifecycle import BYE_AGAIN_S, DUPLICATE_GRACE_S, Role, serve
 from dvf.membership import Change
@@ -81,6 +81,7 @@ class Orchestrator(Role):
         self.rolled: set[str] = set()
         self.recovery_due = False
         self.agent_faults: dict[str, str] = {}  # node -> the line its agent's fault gave (--agent)
+        self.user_agents = {d for d in self.names if rc.agents and rc.agent_of(d) not in ALGORITHMS}
         self.agent_stop: str | None = None  # the first fault of a run started with --on-agent-fault stop
 
     # ---- checkpoints -----------------------------------------------------------------------------
@@ -127,10 +128,13 @@ class Orchestrator(Role):
             peers = m.data.get("missing")
             self.waiting[who] = [str(w)[:64] for w in peers[:8]] if isinstance(peers, list) else []
         self._departure(who, m)
-        if m.event == "agent-fault" and who.startswith("node/") and who in self.need:
+        node = who.removeprefix("node/")
+        # Only a node this run gave a user's agent can fault, and only a stop-on-fault run stops for it: a
+        # forged event on another key, or in another run, changes nothing.
+        if m.event == "agent-fault" and who in self.need and node in self.user_agents:
             line = str(m.data.get("line", "an agent fault"))[:500]
-            self.agent_faults.setdefault(who.removeprefix("node/"), line)
-            if m.data.get("stop") is True and self.agent_stop is None:
+            self.agent_faults.setdefault(node, line)
+            if self.rc.on_agent_fault == "stop" and self.agent_stop is None:
                 self.agent_stop = line
         if m.event == "bye":
             self.byes[who] = m.data

@@ -217,3 +217,27 @@ def test_a_users_agent_killed_and_restarted_under_exact_recovery_gives_the_clean
     assert len(rollbacks) >= 2 and rollbacks[-1]["tick"] > 0
     assert s["held_ticks"] == 0
     assert s["runs"][0]["cost_series_sha256"] == _in_process_sha({"D1": name}, learn, evals)
+
+
+def test_a_forged_agent_fault_changes_nothing_and_a_real_one_stops_only_a_stop_run(tmp_path):
+    """The orchestrator takes an agent-fault only from a node this run gave a user's agent, and stops only a run
+    started with --on-agent-fault stop: a forged event (another node, or stop=True in a continue run) does nothing."""
+    from dvf import wire
+    from orchestrator.service import Orchestrator
+    from tests.helpers import offline, run_config
+
+    def event(rc, node: str, stop: bool) -> tuple[wire.Log, str]:
+        data = {"agent": "x", "line": f"agent x of {node} raised", "stop": stop}
+        return wire.Log(rc.run_id, 50, node, event="agent-fault", data=data), f"dvf/x/log/node/{node}"
+
+    for mode in ("continue", "stop"):
+        rc = run_config(agents=(("D1", "node_agent.builtin:Dvf"),), on_agent_fault=mode)
+        orch = Orchestrator(offline("orchestrator", "orchestrator", rc), rc, tmp_path / mode, progress=False)
+        try:
+            orch._on_log(*event(rc, "D0", True))  # D0 runs the built-in dvf: no agent of its own to fault
+            assert orch.agent_faults == {} and orch.agent_stop is None
+            orch._on_log(*event(rc, "D1", mode == "continue"))  # what the event says of stopping is not trusted
+            assert orch.agent_faults == {"D1": "agent x of D1 raised"}
+            assert orch.agent_stop == (None if mode == "continue" else "agent x of D1 raised")
+        finally:
+            orch.events.close()
