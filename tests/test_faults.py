@@ -79,7 +79,11 @@ def test_kill_9_and_rejoin_a_node(tmp_path):
         assert summary["nodes"]["D1"]["updates"] > 0
         # The summary says why this result may differ from a run without the kill.
         assert summary["held_ticks"] >= len(held)
-        assert {(s["node"], s["neighbour"]) for s in summary["severed"]} == {("D0", "D1"), ("D2", "D1")}
+        severed = {(s["node"], s["neighbour"]) for s in summary["severed"]}
+        # The restarted D1 may go on without a neighbour for a few ticks while their link comes back: that span
+        # is real and listed too, but it is the neighbours' spans without D1 this test is about.
+        assert {("D0", "D1"), ("D2", "D1")} <= severed
+        assert {node for node, neighbour in severed if neighbour != "D1"} <= {"D1"}, severed
         reasons = summary["may_differ_from_clean_run"]
         assert reasons[0] == f"{summary['held_ticks']} held ticks (a node's request missed its tick)"
         assert any(r.startswith("node/D1 restarted from its checkpoint of tick ") for r in reasons)
