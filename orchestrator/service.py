@@ -345,6 +345,10 @@ class Orchestrator(Role):
             if now - max(last_progress, last_resend) > RESEND_AFTER_S and plant_alive:
                 last_resend = now
                 self._ctl("resend", self.done)
+                # And the grant again: one sent while the plant's link was down (its lease ran out and the same
+                # instance came back) is lost, and the plant would wait for it until the run gives up.
+                if self.granted:
+                    self._ctl("grant", self.granted)
                 self.events.write("resend", tick=self.done)
             if now - last_progress > self.rc.stall_s:
                 if not plant_alive:
