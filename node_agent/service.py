@@ -405,12 +405,15 @@ class Node(Role):
             requests = self._requests_of.get(a)
             if requests is None:  # spaces.requests of one node, for each action it takes
                 requests = self._requests_of[a] = tuple((a // m) % 3 - 1 for m in self.action_mult)
-            req = wire.make(wire.Request, keys.run, t, self.name, lines=self.lines, requests=requests)
-            if self.batch is None:
-                self.svc.put(self.req_key, req)
-            else:
-                self.batch.add(req)
+            self._send_request(wire.make(wire.Request, keys.run, t, self.name, lines=self.lines, requests=requests))
         self.svc.put(self.nb_key, wire.make(wire.Neighbour, keys.run, t, self.name, value=v_next, reward=o.reward))
+
+    def _send_request(self, req: wire.Request) -> None:
+        """A request on this node's key, or into its group's batch."""
+        if self.batch is None:
+            self.svc.put(self.req_key, req)
+        else:
+            self.batch.add(req)
 
     def ticks(self) -> Steps:
         """Follow the plant tick by tick until the final observation or a stop."""
@@ -577,8 +580,8 @@ class UserNode(Node):
         self._note_fault(o.tick)
         if a is None and not o.final:
             # Out: its lines are held, said explicitly so that the plant need not wait for the tick timeout.
-            req = wire.make(wire.Request, self.keys.run, o.tick, self.name, lines=self.lines, requests=self._holds)
-            self.svc.put(self.req_key, req) if self.batch is None else self.batch.add(req)
+            self._send_request(wire.make(wire.Request, self.keys.run, o.tick, self.name, lines=self.lines,
+                                         requests=self._holds))
         self._publish(o, a, v_next)
         return obs.act_state, (0 if a is None else a), v_next
 

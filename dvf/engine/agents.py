@@ -162,12 +162,17 @@ def _trial(job: tuple[str, ExperimentConfig, int, str, tuple[tuple[str, str], ..
     grid = load_grid(grid_file)
     rec, run = run_agents(grid, cfg, trial, partial(agent_for, algorithm, agents), agents_label(algorithm, agents),
                           tick_timeout_s, on_fault)
-    calls: dict[str, list[float]] = {}
-    for h in run.hosts:
-        for k, (n, s) in h.calls.items():
-            c = calls.setdefault(k, [0, 0.0])
+    return rec, run.faults(), _total_calls(h.calls for h in run.hosts)
+
+
+def _total_calls(per_part) -> dict[str, list[float]]:
+    """Method -> [calls, seconds] summed over several AgentHost.calls (or such totals)."""
+    total: dict[str, list[float]] = {}
+    for calls in per_part:
+        for k, (n, s) in calls.items():
+            c = total.setdefault(k, [0, 0.0])
             c[0], c[1] = c[0] + n, c[1] + s
-    return rec, run.faults(), calls
+    return total
 
 
 def run_agent_trials(grid_file: str, cfg: ExperimentConfig, algorithm: str, agents: tuple[tuple[str, str], ...],
@@ -190,9 +195,5 @@ def run_agent_trials(grid_file: str, cfg: ExperimentConfig, algorithm: str, agen
                 out.append(res)
                 if progress:
                     progress(f"trial {res[0].trial} done: eval avg cost {res[0].eval_avg_cost}")
-    calls: dict[str, list[float]] = {}
-    for _, _, c in out:
-        for k, (n, s) in c.items():
-            tot = calls.setdefault(k, [0, 0.0])
-            tot[0], tot[1] = tot[0] + n, tot[1] + s
+    calls = _total_calls(c for _, _, c in out)
     return [r for r, _, _ in out], [f for _, fs, _ in out for f in fs], calls, time.perf_counter() - t0

@@ -169,12 +169,9 @@ def stage_audit(plan: Plan, out: Path, workers: int, progress: bool = True,
     known = json.loads(fpath.read_text()) if fpath.exists() else {}
     for spec in audit_specs(plan):
         name = f"{spec.family}{spec.distributors}-s{spec.seed}"
-        path = gdir / f"{name}.toml"
-        if name not in known or not path.exists():
-            text, g, b = generate(spec, name)
-            path.write_text(text)
-            known[name] = {"family": spec.family, **audit.features(g), "all_min_cost": b.all_min,
-                           "best_cost": b.best}
+        path = _generated(spec, name, gdir, known,
+                          lambda g, b, s=spec: {"family": s.family, **audit.features(g), "all_min_cost": b.all_min,
+                                                "best_cost": b.best})
         grids.append(str(path))
         feats.append(known[name])
     _write(fpath, known)
@@ -187,6 +184,16 @@ def stage_audit(plan: Plan, out: Path, workers: int, progress: bool = True,
         costs = {a: float(np.mean([r["eval"][eps]["mean"] for r in res if r["algorithm"] == a])) for a in ALGORITHMS}
         rows.append({"grid": res[0]["grid"], **f, "cost": costs})
     return rows
+
+
+def _generated(spec: GridSpec, name: str, directory: Path, known: dict[str, dict], features) -> Path:
+    """DIR/NAME.toml of a generated grid, written (and its `features(grid, bounds)` put in `known`) unless cached."""
+    path = directory / f"{name}.toml"
+    if name not in known or not path.exists():
+        text, g, b = generate(spec, name)
+        path.write_text(text)
+        known[name] = features(g, b)
+    return path
 
 
 def tree_specs(plan: Plan) -> list[GridSpec]:
@@ -208,13 +215,9 @@ def feeder_files(plan: Plan, out: Path) -> tuple[list[str], dict[str, dict]]:
             known[name] = {"kind": "real", **audit.features(g), "lines": g.n_lines}
         files.append(str(g.source))
     for spec in tree_specs(plan):
-        name = f"tree{spec.distributors}-s{spec.seed}"
-        path = fdir / f"{name}.toml"
-        if name not in known or not path.exists():
-            text, g, _ = generate(spec, name)
-            path.write_text(text)
-            known[name] = {"kind": "generated", **audit.features(g), "lines": g.n_lines,
-                           "city_share": spec.city_share}
+        path = _generated(spec, f"tree{spec.distributors}-s{spec.seed}", fdir, known,
+                          lambda g, _b, s=spec: {"kind": "generated", **audit.features(g), "lines": g.n_lines,
+                                                 "city_share": s.city_share})
         files.append(str(path))
     _write(fpath, known)
     return files, known
