@@ -13,6 +13,8 @@ COPY plant ./plant
 COPY node_agent ./node_agent
 COPY orchestrator ./orchestrator
 COPY configs ./configs
+# The example agents, so that `dvf compose --agent examples/agents/sarsa.py:Sarsa` finds its file in the image.
+COPY examples ./examples
 # A venv: Debian's python3 refuses system-wide pip installs (PEP 668); the slim image does not care.
 # The plant runs its kernels compiled (dvf/kernel.py; nodes run them interpreted): compile them
 # here (from /, so that the installed modules are the ones compiled), into a cache the image keeps: a plant

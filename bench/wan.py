@@ -59,6 +59,7 @@ class Condition:
     lease_ms: int = LEASE_MS
     neighbour_links: bool = True  # nodes connect to the plant and their earlier neighbours (dvf.cli.launcher.dials)
     cut_link_s: float = 0.0  # only the D0-D1 link cut for this long, a third of the way in (both keep the others)
+    hold_cut_s: float = 0.0  # then kept cut until both have logged neighbour-left, at most this much longer
     rto_min_ms: float | None = None
     thin: bool = False
     quick: bool = False  # in the --quick subset
@@ -200,11 +201,19 @@ def run_condition(lab: NetLab, c: Condition, ticks: int, out: Path, tag: str, ve
                 res["partition_s"] = round(time.monotonic() - t_cut, 1)
         if c.cut_link_s:
             if wait_for(lambda: ev.poll() and ev.last_tick >= ticks // 3 or orch.poll() is not None, 300):
-                t_cut = time.monotonic()
+                t_cut, wall_cut, seen = time.monotonic(), time.time(), len(ev.poll())
+
+                def lost() -> list[dict]:
+                    return [e for e in ev.poll()[seen:] if e["event"] == "neighbour-left"
+                            and (e.get("who"), e.get("neighbour")) in (("node/D0", "D1"), ("node/D1", "D0"))]
+
                 with lab.cut_between("D0", "D1"):
                     time.sleep(c.cut_link_s)  # the fault's duration, deliberately
+                    if c.hold_cut_s:  # how long a side takes to give the other up varies: wait for both to
+                        wait_for(lambda: len(lost()) >= 2 or orch.poll() is not None, c.hold_cut_s)
                 res["cut_at"] = ev.last_tick
                 res["partition_s"] = round(time.monotonic() - t_cut, 1)
+                res["left_after_s"] = [round(e["time"] - wall_cut, 2) for e in lost()]
         # Nothing waits forever: a condition gets ten times the time a run at 10 ticks/s would take, at most 15 min.
         deadline = min(900, 60 + ticks / 10 * 10)
         sever_look = None
@@ -259,6 +268,9 @@ def row(r: dict, clean_tps: float | None) -> str:
         notes.append(f"{ev['leave']} leave/{ev['join']} join")
     if ev["rollback"]:
         notes.append(f"{ev['rollback']} rollback")
+    if "left_after_s" in r:
+        notes.append("neighbour-left " + (", ".join(f"{x:g}" for x in r["left_after_s"]) + " s after the cut"
+                                          if r["left_after_s"] else "never, while cut"))
     if r.get("may_differ"):
         notes.append(f"summary: may differ ({len(r['may_differ'])} causes)")
     if "delay_link" in r:

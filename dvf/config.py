@@ -322,9 +322,7 @@ class RunConfig:
     def of(cls, grid: GridIdentity, algorithm: str, trial: int, experiment: ExperimentConfig,
            run_id: str | None = None, **options: Any) -> RunConfig:
         """The run config of a loaded grid; the run id defaults to GRID-ALGORITHM-sSEED-tTRIAL."""
-        agents = options.get("agents") or ()
-        # An agent's name may hold '/' or ':' (a file), which a key cannot: a run with agents names them by hash.
-        rule = algorithm if not agents else "agents-" + hashlib.sha256(json.dumps(agents).encode()).hexdigest()[:8]
+        rule = rule_name(algorithm, options.get("agents") or ())
         run_id = run_id or default_run_id(grid.name, rule, experiment.protocol.seed, trial)
         return cls(grid.name, str(grid.source), grid.sha256, check_algorithm(algorithm), trial, experiment, run_id,
                    **options)
@@ -346,6 +344,12 @@ class RunConfig:
             doc["agents"] = [list(a) for a in self.agents]
             doc["on_agent_fault"] = self.on_agent_fault
         return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def rule_name(algorithm: str, agents: tuple[tuple[str, str], ...] = ()) -> str:
+    """The learning rule's part of a run id: the algorithm, or for a run with agents a hash of their pairs."""
+    # An agent's name may hold '/' or ':' (a file), which a key cannot: a run with agents names them by hash.
+    return algorithm if not agents else "agents-" + hashlib.sha256(json.dumps(agents).encode()).hexdigest()[:8]
 
 
 def default_run_id(grid: str, algorithm: str, seed: int, trial: int) -> str:

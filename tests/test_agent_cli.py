@@ -3,7 +3,8 @@ built-in, and fails a bad agent with exit code 1 and one FAIL line naming what i
 
 The bad agents are written to tmp_path; each differs from a good agent in one way: it raises in act(),
 answers an action out of range, answers a NaN value, keeps an object in its state_dict, draws from
-Python's random module, keeps state outside its state_dict, or sleeps past the tick timeout. The runs
+Python's random module, keeps state outside its state_dict, sleeps past the tick timeout, or acts on
+hash() (the same in a process, another in a process of another PYTHONHASHSEED). The runs
 are short (--ticks), so the whole file takes seconds.
 """
 
@@ -64,6 +65,9 @@ BAD = {
                "        return random.randrange(self.spec.n_actions)"),
     "hidden_state": ('        return {"n": self.n}', "        return {}"),
     "slow": ("    def act(self, obs, draws):\n", "    def act(self, obs, draws):\n        time.sleep(0.05)\n"),
+    # the same in every run of a process, another in a process of another PYTHONHASHSEED (as a node is)
+    "hash_order": ("        return self.spec.action_of((0,) * len(self.spec.lines))",
+                   "        return hash(f'{self.spec.name}{self.n}') % self.spec.n_actions"),
 }
 
 
@@ -127,10 +131,10 @@ def test_check_agent_passes_the_examples_and_a_builtin(name, capsys):
     code, lines, err = dvf(capsys, "check-agent", name, "--ticks", "600")
     assert code == 0, "\n".join(lines) + err
     assert [line.split()[1] for line in lines if line.startswith("ok")] == ["loads", "answers", "deterministic",
-                                                                            "state", "round"]
+                                                                            "state", "round", "processes"]
     assert not fail_lines(lines)
     assert any("µs/call" in line and "value" in line and "act" in line and "learn" in line for line in lines)
-    assert lines[-1] == f"{name}: all 5 checks pass"
+    assert lines[-1] == f"{name}: all 6 checks pass"
 
 
 def test_check_agent_json(capsys):
@@ -138,7 +142,8 @@ def test_check_agent_json(capsys):
     code, lines, _ = dvf(capsys, "check-agent", VOLTAGE, "--ticks", TICKS, "--json")
     (doc,) = [json.loads(line) for line in lines]
     assert code == 0 and doc["ok"] is True and doc["ticks"] == int(TICKS)
-    assert [c["name"] for c in doc["checks"]] == ["loads", "answers", "deterministic", "state", "round trip"]
+    assert [c["name"] for c in doc["checks"]] == ["loads", "answers", "deterministic", "state", "round trip",
+                                                     "processes"]
     assert doc["calls"]["act"]["calls"] == 4 * int(TICKS)  # grid B's four distributors, no act at the final tick
 
 
@@ -150,6 +155,7 @@ def test_check_agent_json(capsys):
     ("random", "deterministic", "in one run and"),
     ("hidden_state", "round trip", "after the reload"),
     ("slow", "answers", "in act(), more than the tick timeout of 0.01 s at tick 0"),
+    ("hash_order", "processes", "a run in another process (PYTHONHASHSEED="),
 ])
 def test_check_agent_fails_a_bad_agent_with_one_line(tmp_path, capsys, kind, check, says):
     """Each bad agent exits 1 with a FAIL line for the check it breaks, saying what it did, and no traceback."""

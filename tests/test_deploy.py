@@ -55,6 +55,32 @@ def test_every_service_command_is_accepted_by_the_cli():
         assert args.health_file == HEALTH_FILE, name  # what the health check probes
 
 
+def test_compose_with_an_agent_gives_every_service_the_same_run_and_a_bad_one_one_line(capsys):
+    """--agent D3=FILE:Class reaches every service, whose run configs agree (the run id of RunConfig, the node's
+    agent); the example's file is in the image; a distributor the grid lacks is one line, not a file."""
+    from dvf.cli.main import main
+    from dvf.roles import flags
+
+    name = "examples/agents/sarsa.py:Sarsa"
+    assert "COPY examples ./examples" in (ROOT / "Dockerfile").read_text()
+    assert main(["compose", "--grid", "B", "--agent", f"D3={name}", "--on-agent-fault", "stop"]) == 0
+    cmds = service_commands(capsys.readouterr().out)
+    cmds.pop("router")
+    configs = {}
+    for svc, argv in cmds.items():
+        assert argv[argv.index("--agent") + 1] == f"D3={name}", svc
+        args = build_parser().parse_args(argv[1:])
+        os.chdir(ROOT)  # the image's working directory holds examples/, as the checkout's root does
+        configs[svc] = flags.run_config(args)
+    assert len({rc.run_id for rc in configs.values()}) == 1
+    rc = configs["node-d3"]
+    assert rc.agent_of("D3") == name and rc.agent_of("D0") == "dvf" and rc.on_agent_fault == "stop"
+    assert rc.run_id.startswith("B-agents-")
+    assert main(["compose", "--grid", "B", "--agent", f"D9={name}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no distributor 'D9'" in err[0], err
+
+
 def test_the_health_probe_follows_the_heartbeat(tmp_path):
     """The health probe passes only while a connected process's heartbeat is fresh; none yet, or a stale one, fails."""
     from dvf import health

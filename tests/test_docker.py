@@ -17,6 +17,8 @@ from pathlib import Path
 import pytest
 
 from dvf.cli.compose import ROUTER_PORT, ZENOHD_IMAGE, compose_yaml
+from dvf.engine.agents import run_agents
+from plant.grid import load_grid
 from tests.helpers import ROOT, engine_sha256, read_events, read_summary, steps_cfg
 
 pytestmark = pytest.mark.slow
@@ -56,11 +58,12 @@ def _image(name: str) -> bool:
 class Grid:
     """One compose project of grid B with its runs directory bind-mounted from the test's tmp dir."""
 
-    def __init__(self, tmp: Path, learn: int, evals: int, every: int, router: str = "dvf") -> None:
+    def __init__(self, tmp: Path, learn: int, evals: int, every: int, router: str = "dvf",
+                 agents: tuple[tuple[str, str], ...] = ()) -> None:
         self.runs = tmp / "runs"
         self.runs.mkdir()
         self.runs.chmod(0o777)  # the containers run as an unprivileged user
-        text = compose_yaml("B", "dvf", learn, evals, router=router, checkpoint_every=every)
+        text = compose_yaml("B", "dvf", learn, evals, router=router, checkpoint_every=every, agents=agents)
         text = text.replace("    - runs:/runs", f"    - {self.runs}:/runs")
         text = text.replace("./configs/zenoh/", f"{ROOT}/configs/zenoh/")  # the file is written elsewhere
         text = text.replace(f'    ports:\n      - "{ROUTER_PORT}"\n', "")  # no clash with a grid the user runs
@@ -124,6 +127,25 @@ def test_docker_compose_up_learns_grid_b_like_the_engine(images, tmp_path, route
         assert up.returncode == 0, up.stdout[-3000:]
         summary = read_summary(grid.runs / "B")
         assert summary["runs"][0]["cost_series_sha256"] == engine_sha256("B", "dvf", steps_cfg(900, 300))
+    finally:
+        grid.compose("down", "-v", "--remove-orphans")
+
+
+@pytest.mark.timeout(900)
+def test_docker_compose_up_with_a_users_agent_on_one_node_gives_the_in_process_result(images, tmp_path):
+    """`dvf compose --agent D3=examples/agents/sarsa.py:Sarsa`: the agent's file is the image's, and the mixed run's
+    cost series is the one `dvf experiment --agent D3=...` gives."""
+    name = "examples/agents/sarsa.py:Sarsa"  # relative: the image's working directory holds examples/
+    grid = Grid(tmp_path, 900, 300, 1000, "dvf", agents=(("D3", name),))
+    try:
+        up = grid.compose("up", "--no-build", "--abort-on-container-exit", "--exit-code-from", "orchestrator",
+                          timeout=400)
+        assert up.returncode == 0, up.stdout[-3000:]
+        summary = read_summary(grid.runs / "B")
+        assert summary["nodes"]["D3"]["agent"] == name and summary["agent_faults"] == []
+        rec, _ = run_agents(load_grid("B"), steps_cfg(900, 300), 0,
+                            lambda d: f"{ROOT}/{name}" if d == "D3" else "dvf", "x")
+        assert summary["runs"][0]["cost_series_sha256"] == rec.cost_series_sha256
     finally:
         grid.compose("down", "-v", "--remove-orphans")
 

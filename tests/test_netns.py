@@ -160,6 +160,7 @@ def _tail(tmp: Path) -> str:
     return "\n".join(f"--- {p.name}\n{p.read_text()[-1500:]}" for p in sorted(tmp.glob("proc-*.log")))
 
 
+@pytest.mark.slow  # the default run's 10 minutes; CI runs it in make test-slow
 @pytest.mark.timeout(300)
 def test_separate_hosts_kill_9_restart_and_link_cut(lab, tmp_path):
     """On network namespaces as hosts, a node killed with -9 rejoins from its checkpoint, a node cut off comes back,

@@ -49,8 +49,14 @@ def _observe(out, mode: str, how: str, topology: str) -> str:
     return obs.stdout
 
 
-@pytest.mark.parametrize(("mode", "how", "topology"), [("peer", "never", "mesh"), ("client", "never", "mesh"),
-                                                      ("peer", "slow", "mesh"), ("client", "slow", "mesh"),
+# Two cases in the default run (a slow peer, a stalled client of the router), the rest in make test-slow.
+_SLOW = pytest.mark.slow
+
+
+@pytest.mark.parametrize(("mode", "how", "topology"), [pytest.param("peer", "never", "mesh", marks=_SLOW),
+                                                      pytest.param("client", "never", "mesh", marks=_SLOW),
+                                                      ("peer", "slow", "mesh"),
+                                                      pytest.param("client", "slow", "mesh", marks=_SLOW),
                                                       ("client", "never", "router")])
 def test_an_observer_that_never_reads_or_reads_slowly_leaves_the_result_and_the_ticks_unchanged(
         tmp_path, mode, how, topology):

@@ -159,7 +159,7 @@ def test_a_role_process_ends_even_with_a_non_daemon_thread_left(tmp_path):
 
 @pytest.mark.distributed
 @pytest.mark.timeout(240)
-@pytest.mark.parametrize("where", ["own", "elsewhere"])
+@pytest.mark.parametrize("where", [pytest.param("own", marks=pytest.mark.slow), "elsewhere"])
 def test_a_second_instance_of_a_running_node_is_refused_and_the_run_is_unharmed(tmp_path, where):
     """On a whole grid, a second D0 started beside the running one refuses in one line; nothing mixes.
 

@@ -203,6 +203,7 @@ def test_longest_citiless_path_of_grid_c_is_its_corridor():
 
 # ---- the command ---------------------------------------------------------------------------------------------
 
+@pytest.mark.slow  # the default run's 10 minutes; CI runs it in make test-slow
 @pytest.mark.timeout(400)
 def test_dvf_study_quick_writes_every_section_and_resumes_from_its_cache(tmp_path):
     """dvf study --quick writes every section, figure and grid; run again, it takes every stage from its cache."""

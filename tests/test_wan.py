@@ -54,15 +54,17 @@ def test_delay_loss_and_a_partition_give_the_engines_result(lab, tmp_path):
 
 @pytest.mark.timeout(180)
 def test_two_live_neighbours_whose_link_is_cut_hear_each_other_again(lab, tmp_path):
-    """The D0-D1 link alone cut for 3 s, past the 1 s lease: both log neighbour-left, then neighbour-joined, and the
-    summary names the span, which ends before the run does."""
+    """The D0-D1 link alone cut past the 1 s lease, 3 s and then until both have logged neighbour-left (within 20 s):
+    both then log neighbour-joined, and the summary names the span, which ends before the run does."""
     ticks = CUT_TICKS  # the run ticks on during the cut: ticks enough after it for the link to come back in
     out = tmp_path / "run"
     out.mkdir()
-    r = run_condition(lab, Condition("link D0-D1 cut 3 s", cut_link_s=3), ticks, out, f"tl-{id(lab)}", verbose=False)
+    cond = Condition("link D0-D1 cut 3 s, held until both left", cut_link_s=3, hold_cut_s=20)
+    r = run_condition(lab, cond, ticks, out, f"tl-{id(lab)}", verbose=False)
     logs = "\n".join(f"--- {p.name}\n{p.read_text()[-1500:]}" for p in sorted(out.glob("*.log")))
     assert "error" not in r, f"{r['error']}\n{logs}"
-    assert r["events"]["neighbour-left"] >= 2, r  # the cut outlasted the lease: each lost the other
+    # The cut outlasted the lease: each lost the other while it lasted (left_after_s: s from the cut to each).
+    assert len(r["left_after_s"]) == 2, f"{ {k: v for k, v in r.items() if k != 'links'} }\n{logs}"
     assert r["severed"] == [], f"neighbours that never heard each other again: {r['severed']}\n{logs}"
     spans = json.loads((out / "summary.json").read_text())["severed"]
     pairs = {(s["node"], s["neighbour"]) for s in spans}

@@ -163,6 +163,7 @@ def test_the_inbox_never_waits_and_stays_bounded():
 LEARN, EVAL = 9000, 1000
 
 
+@pytest.mark.slow  # tests/test_deploy.py watches a live grid in the default run; CI runs this one too
 @pytest.mark.distributed
 @pytest.mark.timeout(240)
 def test_dvf_watch_run_dir_lists_every_member_of_a_live_default_run(tmp_path):

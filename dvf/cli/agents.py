@@ -3,7 +3,7 @@
 check-agent is in the spirit of PettingZoo's api_test: short in-process runs of the agent on every
 distributor of a grid (dvf/engine/agents.py), each property a line `ok` or `FAIL` with its reason:
 it loads, answers in range, gives the same run for the same seed, saves a state that checkpoints
-take, and continues a run from that state exactly. A bad agent is FAIL lines and exit code 1, never a
+take, continues a run from that state exactly, and gives the same run in another process. A bad agent is FAIL lines and exit code 1, never a
 traceback (docs/agents.md).
 """
 
@@ -11,14 +11,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
+import sys
 import tempfile
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from dvf.errors import UsageError
 from dvf.roles import flags
 
-CHECKS = ("loads", "answers", "deterministic", "state", "round trip")
+CHECKS = ("loads", "answers", "deterministic", "state", "round trip", "processes")
 DEFAULT_TICKS = 3000  # two thirds learn, one third evaluates: every phase, several episodes, in seconds
 MIN_TICKS = 8
 
@@ -230,12 +234,90 @@ def _timings(run) -> dict[str, dict]:
     return out
 
 
-def check_agent(name: str, grid, cfg, tick_timeout_s: float) -> tuple[list[Check], dict[str, dict] | None]:
-    """Every check of an agent on a grid, in order, and the timings of its calls (None if it never ran)."""
+# ---- the same run in another process ------------------------------------------------------------------------
+
+PROCESS_DEADLINE_S = 60.0  # beyond 10x the first run's time: start-up, imports and the grid's load
+
+
+@dataclass(frozen=True)
+class _Trace:
+    """What two runs are compared on, from a run here or from one in another process (as JSON)."""
+
+    grid: object
+    actions: list
+    values: list
+    cost: list
+    digests: list | None
+
+
+def _trace_doc(run) -> dict:
+    """A run's actions, values, costs (floats round-trip through JSON exactly) and final state digests."""
+    return {"actions": run.actions, "values": run.values, "cost": [float(c) for c in run.cost],
+            "digests": _digests(run)}
+
+
+def trace_main() -> None:
+    """The child of the `processes` check: one run of the agent from the JSON on stdin, its trace on stdout."""
+    job = json.load(sys.stdin)
+    try:
+        grid, cfg = _config(argparse.Namespace(**job["args"]))
+        run, err = _run(job["name"], grid, cfg, job["args"]["tick_timeout"])
+        doc = {"error": err} if run is None or err else _trace_doc(run)
+    except Exception as e:  # noqa: BLE001 - reported by the parent as the check's reason
+        doc = {"error": _user_error(e)}
+    sys.stdout.write(json.dumps(doc))
+
+
+def _other_hash_seed() -> str:
+    """A PYTHONHASHSEED other than this process's: set and dict-of-set orders then differ, as between nodes."""
+    mine = os.environ.get("PYTHONHASHSEED", "random")
+    return "2" if mine == "1" else "1"
+
+
+def _check_processes(a, args: argparse.Namespace, name: str, run_s: float) -> Check:
+    """The same run in a fresh process with another PYTHONHASHSEED gives the same actions, values, costs, states."""
+    import numpy as np
+
+    seed = _other_hash_seed()
+    job = {"name": name, "args": {k: getattr(args, k) for k in ("grid", "ticks", "seed", "tick_timeout", "set")}}
+    deadline = PROCESS_DEADLINE_S + 10 * run_s
+    try:
+        p = subprocess.run([sys.executable, "-c", "from dvf.cli.agents import trace_main; trace_main()"],
+                           input=json.dumps(job), capture_output=True, text=True, timeout=deadline,
+                           env={**os.environ, "PYTHONHASHSEED": seed}, cwd=os.getcwd())
+        doc = json.loads(p.stdout) if p.returncode == 0 else {"error": (p.stderr.strip().splitlines() or ["?"])[-1]}
+    except subprocess.TimeoutExpired:
+        doc = {"error": f"it did not finish within {deadline:.0f} s"}
+    except json.JSONDecodeError:
+        doc = {"error": "it printed no trace (does the agent's module print to standard output when imported?)"}
+    if "error" in doc:
+        return Check("processes", False, f"not judged: the run in another process failed: {doc['error']}")
+    b = _Trace(a.grid, doc["actions"], doc["values"], np.asarray(doc["cost"], dtype=np.float64), doc["digests"])
+    diff = _first_difference(a, b)
+    if diff is None and doc["digests"] != _digests(a):
+        d = next(n for n, x, y in zip(a.grid.distributors, _digests(a) or [], doc["digests"] or [], strict=True)
+                 if x != y)
+        diff = f"{d}'s final state_dict differs"
+    if diff is not None:
+        return Check("processes", False, f"a run in another process (PYTHONHASHSEED={seed}): {diff}; a node is a "
+                                         f"process of its own: iterate over spec.neighbours or sorted names, never "
+                                         f"over a set, and hash nothing with hash()")
+    return Check("processes", True, f"a run in another process (PYTHONHASHSEED={seed}): the same actions, values, "
+                                    f"costs and final states, as the node processes of a run must give")
+
+
+def check_agent(name: str, grid, cfg, tick_timeout_s: float,
+                args: argparse.Namespace | None = None) -> tuple[list[Check], dict[str, dict] | None]:
+    """Every check of an agent on a grid, in order, and the timings of its calls (None if it never ran).
+
+    args: the command's flags, for the `processes` check's run in another process (None: that check is left out).
+    """
     loads = _check_loads(name, grid, cfg)
     if not loads.ok:
         return [loads], None
+    t0 = time.perf_counter()
     a, err_a = _run(name, grid, cfg, tick_timeout_s)
+    run_s = time.perf_counter() - t0
     if a is None:
         return [loads, Check("answers", False, err_a)], None
     b, err_b = _run(name, grid, cfg, tick_timeout_s)
@@ -244,13 +326,17 @@ def check_agent(name: str, grid, cfg, tick_timeout_s: float) -> tuple[list[Check
     det = _check_deterministic(a, b, cfg.protocol.seed) if b is not None else Check("deterministic", False, err_b)
     with tempfile.TemporaryDirectory(prefix="dvf-check-agent-") as tmp:
         state = _check_state(a, Path(tmp))
-    return [loads, _check_answers(a), det, state, _check_round_trip(a, c, err_c, at, det.ok, state.ok)], _timings(a)
+    checks = [loads, _check_answers(a), det, state, _check_round_trip(a, c, err_c, at, det.ok, state.ok)]
+    if args is not None:
+        checks.append(_check_processes(a, args, name, run_s) if det.ok else
+                      Check("processes", False, "not judged: two runs in this process already differ (deterministic)"))
+    return checks, _timings(a)
 
 
 def cmd_check_agent(args: argparse.Namespace) -> int:
     """Run the conformance checks of one agent; exit 0 if all pass, 1 if any fails."""
     grid, cfg = _config(args)
-    checks, timings = check_agent(args.name, grid, cfg, args.tick_timeout)
+    checks, timings = check_agent(args.name, grid, cfg, args.tick_timeout, args)
     passed = all(c.ok for c in checks) and len(checks) == len(CHECKS)
     if args.json:
         print(json.dumps({"agent": args.name, "grid": grid.name, "ticks": cfg.protocol.total_steps,
@@ -292,7 +378,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "grid: it loads and constructs for each; every action is in range, every value finite within the "
         "bound and every call within --tick-timeout; the same seed gives the same run; its state_dict() is "
         "what a checkpoint takes; and a run whose agents are reloaded from their state halfway goes on "
-        "exactly as one straight through. It prints a line ok or FAIL for each, with the reason, and the "
+        "exactly as one straight through, and so does the same run in a fresh process with another "
+        "PYTHONHASHSEED (as each node is). It prints a line ok or FAIL for each, with the reason, and the "
         "mean time of a value, act and learn call (--json: as one JSON document); exit code 0 if all pass, "
         "1 if any fails. It writes no file.",
         ["dvf check-agent examples/agents/sarsa.py:Sarsa",

@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from dvf.config import default_run_id, rule_name
 from dvf.errors import UsageError
 from dvf.roles import flags
 from plant.grid import load_grid
@@ -47,20 +48,26 @@ def _dvf_router_command(*member_of: str) -> list[str]:
 
 def compose_yaml(grid: str, algorithm: str = "dvf", learn_steps: int = 60000, eval_steps: int = 60000,
                  base: str = "python:3.11-slim", router: str = "zenohd",
-                 checkpoint_every: int = flags.CHECKPOINT_EVERY) -> str:
+                 checkpoint_every: int = flags.CHECKPOINT_EVERY, agents: tuple[tuple[str, str], ...] = (),
+                 on_agent_fault: str = "continue") -> str:
     """The compose file as text (hand-written YAML: no extra dependency, stable output).
 
     router "zenohd" runs the official image with configs/zenoh/router.json5; "dvf" runs `dvf router`.
+    agents: (distributor or "*", agent name) pairs, as flags.agent_pairs gives them, for every service.
     """
     if router not in ("zenohd", "dvf"):
         raise ValueError(f"router {router!r}: use zenohd or dvf")
     g = load_grid(grid)
     name = g.name
-    run_id = f"{name}-{algorithm}-s0-t0"
+    run_id = default_run_id(name, rule_name(algorithm, agents), 0, 0)
     common = ["--grid", name, "--algorithm", algorithm, "--learn-steps", str(learn_steps), "--eval-steps",
               str(eval_steps), "--run-id", run_id, "--mode", "client", "--connect", "tcp/router:7447",
               "--connect-timeout", "60", "--checkpoint-dir", f"/runs/{name}/checkpoints", "--checkpoint-every",
               str(checkpoint_every), "--health-file", HEALTH_FILE]
+    for d, agent in agents:
+        common += ["--agent", agent if d == "*" else f"{d}={agent}"]
+    if on_agent_fault != "continue":
+        common += ["--on-agent-fault", on_agent_fault]
     services: list[tuple[str, list[str], str]] = [
         ("orchestrator", ["dvf", "orchestrator", *common, "--out", f"/runs/{name}"], "on-failure"),
         ("plant", ["dvf", "plant", *common], "on-failure"),
@@ -114,8 +121,11 @@ def cmd_compose(args: argparse.Namespace) -> int:
                         ("--checkpoint-every", args.checkpoint_every)):
             if n < 1:
                 raise UsageError(f"{flag} must be >= 1, got {n}")
+        # Names are checked, not loaded: the agents' files are the image's (examples/ is in it), not this host's.
+        agents = flags.agent_pairs(args.agent, load_grid(args.grid).distributors, load=False)
         text = compose_yaml(args.grid, args.algorithm, args.learn_steps, args.eval_steps, router=args.router,
-                            checkpoint_every=args.checkpoint_every)
+                            checkpoint_every=args.checkpoint_every, agents=agents,
+                            on_agent_fault=args.on_agent_fault)
     if args.out == "-":
         sys.stdout.write(text)
     else:
@@ -134,7 +144,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "writes one file, --out FILE (default: standard output); --router-override writes instead the "
         "override file that swaps zenohd for dvf router.",
         ["dvf compose --grid B --out docker-compose.yml",
-         "dvf compose --router-override --out docker-compose.dvf-router.yml"])
+         "dvf compose --grid B --agent D3=examples/agents/sarsa.py:Sarsa --out docker-compose.yml"])
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--grid", help=flags.GRID_HELP)
     what.add_argument("--router-override", dest="router_override", action="store_true",
@@ -144,6 +154,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint-every", dest="checkpoint_every", type=int, default=flags.CHECKPOINT_EVERY,
                    help=f"ticks between checkpoints of every process (default {flags.CHECKPOINT_EVERY})")
     p.add_argument("--algorithm", default="dvf", help="global, local, dreward or dvf (default dvf)")
+    flags.add_agent_flags(p)
     p.add_argument("--learn-steps", dest="learn_steps", type=int, default=60000, help="learning ticks (default 60000)")
     p.add_argument("--eval-steps", dest="eval_steps", type=int, default=60000, help="evaluation ticks (default 60000)")
     flags.add_out(p, "FILE", "the file to write, - for standard output (default -)", default="-")
