@@ -3,8 +3,8 @@
 check-agent is in the spirit of PettingZoo's api_test: short in-process runs of the agent on every
 distributor of a grid (dvf/engine/agents.py), each property a line `ok` or `FAIL` with its reason:
 it loads, answers in range, gives the same run for the same seed, saves a state that checkpoints
-take, continues a run from that state exactly, and gives the same run in another process. A bad agent is FAIL lines and exit code 1, never a
-traceback (docs/agents.md).
+take, continues a run from that state exactly, and gives the same run in another process. A bad
+agent is FAIL lines and exit code 1, never a traceback (docs/agents.md).
 """
 
 from __future__ import annotations
