@@ -59,7 +59,7 @@ class Grid:
     """One compose project of grid B with its runs directory bind-mounted from the test's tmp dir."""
 
     def __init__(self, tmp: Path, learn: int, evals: int, every: int, router: str = "dvf",
-                 agents: tuple[tuple[str, str], ...] = ()) -> None:
+                 agents: tuple[str, ...] = ()) -> None:
         self.runs = tmp / "runs"
         self.runs.mkdir()
         self.runs.chmod(0o777)  # the containers run as an unprivileged user
@@ -136,7 +136,7 @@ def test_docker_compose_up_with_a_users_agent_on_one_node_gives_the_in_process_r
     """`dvf compose --agent D3=examples/agents/sarsa.py:Sarsa`: the agent's file is the image's, and the mixed run's
     cost series is the one `dvf experiment --agent D3=...` gives."""
     name = "examples/agents/sarsa.py:Sarsa"  # relative: the image's working directory holds examples/
-    grid = Grid(tmp_path, 900, 300, 1000, "dvf", agents=(("D3", name),))
+    grid = Grid(tmp_path, 900, 300, 1000, "dvf", agents=(f"D3={name}",))
     try:
         up = grid.compose("up", "--no-build", "--abort-on-container-exit", "--exit-code-from", "orchestrator",
                           timeout=400)

@@ -173,14 +173,18 @@ def _check_answers(run) -> Check:
                                   f"+-{spec.max_value:.6g}, calls within {run.hosts[0].tick_timeout_s:g} s")
 
 
+def _run_difference(a, b, digests_a: list[str] | None, digests_b: list[str] | None) -> str | None:
+    """Where two runs part: an action, a value, a cost, else a final state (digests None: not taken); None: nowhere."""
+    diff = _first_difference(a, b)
+    if diff is None and digests_a is not None and digests_b is not None and digests_a != digests_b:
+        d = next(n for n, x, y in zip(a.grid.distributors, digests_a, digests_b, strict=True) if x != y)
+        diff = f"{d}'s final state_dict differs between the runs"
+    return diff
+
+
 def _check_deterministic(a, b, seed: int) -> Check:
     """Two runs of the same seed give the same actions, values, costs and final states."""
-    diff = _first_difference(a, b)
-    if diff is None:
-        da, db = _digests(a), _digests(b)
-        if da is not None and da != db:
-            d = next(n for n, x, y in zip(a.grid.distributors, da, db, strict=True) if x != y)
-            diff = f"{d}'s final state_dict differs between the runs"
+    diff = _run_difference(a, b, _digests(a), _digests(b))
     if diff is not None:
         return Check("deterministic", False, f"two runs of seed {seed}: {diff}; draw randomness only from Draws "
                                              f"(never Python's random, numpy's global random or the clock)")
@@ -241,13 +245,12 @@ PROCESS_DEADLINE_S = 60.0  # beyond 10x the first run's time: start-up, imports 
 
 @dataclass(frozen=True)
 class _Trace:
-    """What two runs are compared on, from a run here or from one in another process (as JSON)."""
+    """A run in another process as _first_difference reads a run: its grid, actions, values and costs."""
 
     grid: object
     actions: list
     values: list
-    cost: list
-    digests: list | None
+    cost: object  # float64 array, as AgentRun.cost
 
 
 def _trace_doc(run) -> dict:
@@ -262,7 +265,7 @@ def trace_main() -> None:
     try:
         grid, cfg = _config(argparse.Namespace(**job["args"]))
         run, err = _run(job["name"], grid, cfg, job["args"]["tick_timeout"])
-        doc = {"error": err} if run is None or err else _trace_doc(run)
+        doc = {"error": err} if err else _trace_doc(run)
     except Exception as e:  # noqa: BLE001 - reported by the parent as the check's reason
         doc = {"error": _user_error(e)}
     sys.stdout.write(json.dumps(doc))
@@ -292,12 +295,8 @@ def _check_processes(a, args: argparse.Namespace, name: str, run_s: float) -> Ch
         doc = {"error": "it printed no trace (does the agent's module print to standard output when imported?)"}
     if "error" in doc:
         return Check("processes", False, f"not judged: the run in another process failed: {doc['error']}")
-    b = _Trace(a.grid, doc["actions"], doc["values"], np.asarray(doc["cost"], dtype=np.float64), doc["digests"])
-    diff = _first_difference(a, b)
-    if diff is None and doc["digests"] != _digests(a):
-        d = next(n for n, x, y in zip(a.grid.distributors, _digests(a) or [], doc["digests"] or [], strict=True)
-                 if x != y)
-        diff = f"{d}'s final state_dict differs"
+    b = _Trace(a.grid, doc["actions"], doc["values"], np.asarray(doc["cost"], dtype=np.float64))
+    diff = _run_difference(a, b, _digests(a), doc["digests"])
     if diff is not None:
         return Check("processes", False, f"a run in another process (PYTHONHASHSEED={seed}): {diff}; a node is a "
                                          f"process of its own: iterate over spec.neighbours or sorted names, never "

@@ -48,24 +48,26 @@ def _dvf_router_command(*member_of: str) -> list[str]:
 
 def compose_yaml(grid: str, algorithm: str = "dvf", learn_steps: int = 60000, eval_steps: int = 60000,
                  base: str = "python:3.11-slim", router: str = "zenohd",
-                 checkpoint_every: int = flags.CHECKPOINT_EVERY, agents: tuple[tuple[str, str], ...] = (),
+                 checkpoint_every: int = flags.CHECKPOINT_EVERY, agents: tuple[str, ...] = (),
                  on_agent_fault: str = "continue") -> str:
     """The compose file as text (hand-written YAML: no extra dependency, stable output).
 
     router "zenohd" runs the official image with configs/zenoh/router.json5; "dvf" runs `dvf router`.
-    agents: (distributor or "*", agent name) pairs, as flags.agent_pairs gives them, for every service.
+    agents: --agent's values (NAME or D3=NAME), for every service; a bad one is a UsageError. Names are checked,
+    not loaded: the agents' files are the image's (examples/ is in it), not this host's.
     """
     if router not in ("zenohd", "dvf"):
         raise ValueError(f"router {router!r}: use zenohd or dvf")
     g = load_grid(grid)
     name = g.name
-    run_id = default_run_id(name, rule_name(algorithm, agents), 0, 0)
+    pairs = flags.agent_pairs(list(agents), g.distributors, load=False)
+    run_id = default_run_id(name, rule_name(algorithm, pairs), 0, 0)
     common = ["--grid", name, "--algorithm", algorithm, "--learn-steps", str(learn_steps), "--eval-steps",
               str(eval_steps), "--run-id", run_id, "--mode", "client", "--connect", "tcp/router:7447",
               "--connect-timeout", "60", "--checkpoint-dir", f"/runs/{name}/checkpoints", "--checkpoint-every",
               str(checkpoint_every), "--health-file", HEALTH_FILE]
-    for d, agent in agents:
-        common += ["--agent", agent if d == "*" else f"{d}={agent}"]
+    for a in agents:
+        common += ["--agent", a]
     if on_agent_fault != "continue":
         common += ["--on-agent-fault", on_agent_fault]
     services: list[tuple[str, list[str], str]] = [
@@ -121,10 +123,8 @@ def cmd_compose(args: argparse.Namespace) -> int:
                         ("--checkpoint-every", args.checkpoint_every)):
             if n < 1:
                 raise UsageError(f"{flag} must be >= 1, got {n}")
-        # Names are checked, not loaded: the agents' files are the image's (examples/ is in it), not this host's.
-        agents = flags.agent_pairs(args.agent, load_grid(args.grid).distributors, load=False)
         text = compose_yaml(args.grid, args.algorithm, args.learn_steps, args.eval_steps, router=args.router,
-                            checkpoint_every=args.checkpoint_every, agents=agents,
+                            checkpoint_every=args.checkpoint_every, agents=tuple(args.agent),
                             on_agent_fault=args.on_agent_fault)
     if args.out == "-":
         sys.stdout.write(text)
